@@ -1,0 +1,197 @@
+"""Reading MCAP files record by record, recovering what precedes any damage.
+
+The reader walks the data section itself instead of trusting the summary, so a file cut short
+(a recorder killed with SIGKILL, a full disk, a copy interrupted) still yields every complete
+chunk before the cut. Each top-level record's length is checked against the file size before it is
+read, and each chunk's CRC is verified: a truncated tail ends the scan, a corrupt chunk in the
+middle costs that chunk only. What was lost is reported in :attr:`RecordingReader.damage`.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import breakup_chunk
+
+from edge.errors import RecordingError
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+_RECORD_HEAD = struct.Struct("<BQ")
+
+
+@dataclass(frozen=True)
+class Damage:
+    """One damaged region of a recording."""
+
+    offset: int  # byte offset of the first unusable record
+    length: int  # bytes that could not be used
+    reason: str
+    last_good_log_ns: int | None  # log time of the last message recovered before the damage
+
+    def describe(self, path: Path | str) -> str:
+        until = ""
+        if self.last_good_log_ns is not None:
+            until = f"; messages up to log time {self.last_good_log_ns} ns recovered"
+        return f"{path}: {self.reason} at byte {self.offset}: {self.length} bytes lost{until}"
+
+
+@dataclass
+class RecordingContents:
+    """What the scan has met so far besides messages."""
+
+    header: Header | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    complete: bool = False  # the data section ended properly (DataEnd or Footer seen)
+
+
+class RecordingReader:
+    """Sequential reader of one MCAP file (ours or foreign)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self._file: BinaryIO = open(self.path, "rb")  # noqa: SIM115 (closed in close())
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot open ({exc.strerror or exc})") from exc
+        self.size = self.path.stat().st_size
+        magic = self._file.read(len(MAGIC))
+        if magic != MAGIC:
+            self._file.close()
+            raise RecordingError(
+                f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes); "
+                "give a recording written by edge or by ros2 bag with the mcap storage plugin"
+            )
+        self.contents = RecordingContents()
+        self.damage: list[Damage] = []
+        self.bytes_read = len(MAGIC)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> RecordingReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def prelude(self) -> RecordingContents:
+        """Read the records before the first chunk or message (header, attachments, metadata:
+        where edge puts the rig and the config) without consuming the data section."""
+        start = self._file.tell()
+        while True:
+            head = self._file.read(_RECORD_HEAD.size)
+            if len(head) < _RECORD_HEAD.size:
+                break
+            opcode, length = _RECORD_HEAD.unpack(head)
+            if opcode in (Opcode.CHUNK, Opcode.MESSAGE, Opcode.DATA_END, Opcode.FOOTER):
+                break
+            if self._file.tell() + length > self.size:
+                break
+            body = self._file.read(length)
+            try:
+                for record in self._parse(opcode, body):
+                    self._note(record)
+            except Exception:  # reported when messages() reaches it
+                break
+        self._file.seek(start)
+        return self.contents
+
+    def messages(self) -> Iterator[tuple[Channel, Message]]:
+        """Every message of the data section in file order, with its channel. Damage is recorded
+        in :attr:`damage` (and logged) instead of raised."""
+        last_log: int | None = None
+        while True:
+            offset = self._file.tell()
+            head = self._file.read(_RECORD_HEAD.size)
+            if len(head) == 0:
+                if not self.contents.complete:
+                    self._damaged(offset, 0, "file ends without a footer", last_log)
+                return
+            if len(head) < _RECORD_HEAD.size:
+                self._damaged(offset, self.size - offset, "truncated record header", last_log)
+                return
+            opcode, length = _RECORD_HEAD.unpack(head)
+            end = offset + _RECORD_HEAD.size + length
+            if end > self.size:
+                self._damaged(offset, self.size - offset, "truncated record", last_log)
+                return
+            body = self._file.read(length)
+            self.bytes_read = end
+            if opcode == Opcode.FOOTER or opcode == Opcode.DATA_END:
+                self.contents.complete = True
+                return
+            try:
+                records = self._parse(opcode, body)
+            except Exception as exc:  # corrupt record: costs this record, not the file
+                self._damaged(offset, end - offset, f"corrupt record ({exc})", last_log)
+                continue
+            for record in records:
+                if isinstance(record, Message):
+                    channel = self.contents.channels.get(record.channel_id)
+                    if channel is None:
+                        continue
+                    last_log = record.log_time
+                    yield channel, record
+                else:
+                    self._note(record)
+
+    def _parse(self, opcode: int, body: bytes) -> list[object]:
+        stream = ReadDataStream(io.BytesIO(body))
+        if opcode == Opcode.CHUNK:
+            return list(breakup_chunk(Chunk.read(stream), validate_crc=True))
+        if opcode == Opcode.MESSAGE:
+            return [Message.read(stream, len(body))]
+        reader = _TOP_LEVEL.get(opcode)
+        return [] if reader is None else [reader(stream)]
+
+    def _note(self, record: object) -> None:
+        c = self.contents
+        if isinstance(record, Schema):
+            c.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            c.channels[record.id] = record
+        elif isinstance(record, Attachment):
+            c.attachments[record.name] = bytes(record.data)
+        elif isinstance(record, Metadata):
+            c.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, Header):
+            c.header = record
+
+    def schema_of(self, channel: Channel) -> Schema | None:
+        return self.contents.schemas.get(channel.schema_id)
+
+    def _damaged(self, offset: int, length: int, reason: str, last_log: int | None) -> None:
+        damage = Damage(offset, length, reason, last_log)
+        self.damage.append(damage)
+        log.warning(damage.describe(self.path))
+
+
+_TOP_LEVEL = {
+    Opcode.HEADER: Header.read,
+    Opcode.SCHEMA: Schema.read,
+    Opcode.CHANNEL: Channel.read,
+    Opcode.ATTACHMENT: Attachment.read,
+    Opcode.METADATA: Metadata.read,
+}
