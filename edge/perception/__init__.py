@@ -1,0 +1,1 @@
+"""Perception: where the stems are (LiDAR-only clusters, or detections on the image)."""

@@ -1,0 +1,102 @@
+"""LiDAR-only stem finding on point sets with the geometry a ray caster gives."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from edge.perception.ground import GroundMap
+from edge.perception.lidar_stems import LidarStemConfig, find_stems, kasa_circle
+
+SENSOR = np.array([0.0, 0.0, 1.0])
+
+
+def ground(e, n):
+    return 0.05 * e + 0.1 * np.sin(n / 4)
+
+
+def visible_arc(rng, centre, radius, heights, noise=0.02, step_deg=0.4):
+    """Points on the near side of a vertical circular stem seen from SENSOR."""
+    out = []
+    view = np.arctan2(SENSOR[1] - centre[1], SENSOR[0] - centre[0])
+    d = np.hypot(*(centre[:2] - SENSOR[:2]))
+    half = np.arccos(min(radius / d, 1.0))  # tangent points
+    n = max(int(np.degrees(2 * half * radius / d) / step_deg), 3)
+    for z in heights:
+        a = view + rng.uniform(-half, half, n)
+        p = np.stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)], axis=1)
+        ray = p - SENSOR[:2]
+        p += ray / np.linalg.norm(ray, axis=1)[:, None] * rng.normal(0, noise, (n, 1))
+        out.append(np.column_stack([p, np.full(n, ground(*centre[:2]) + z)]))
+    return np.concatenate(out)
+
+
+def scene(seed=0):
+    rng = np.random.default_rng(seed)
+    stems = []
+    while len(stems) < 25:
+        c = rng.uniform([-12, -12], [12, 12])
+        if np.hypot(*c) < 1.5 or any(np.hypot(*(c - s[0])) < 1.5 for s in stems):
+            continue
+        stems.append((c, rng.uniform(0.05, 0.35)))
+    pts = [
+        visible_arc(rng, c, r, np.arange(0.4, 2.4, 0.12) + rng.uniform(0, 0.1)) for c, r in stems
+    ]
+    # ground and leafy undergrowth reaching above breast height
+    g = rng.uniform(-14, 14, (30000, 2))
+    pts.append(np.column_stack([g, ground(*g.T) + rng.normal(0, 0.02, len(g))]))
+    shrubs = []
+    while len(shrubs) < 12:
+        c = rng.uniform([-12, -12], [12, 12])
+        if any(np.hypot(*(c - s[0])) < 1.0 for s in stems):
+            continue  # undergrowth touching a stem merges with it: not what this test is about
+        blob = c + rng.normal(0, 0.35, (400, 2))
+        z = ground(*blob.T) + rng.uniform(0.2, 1.8, 400)
+        pts.append(np.column_stack([blob, z]))
+        shrubs.append(c)
+    xyz = np.concatenate(pts)
+    return xyz, stems
+
+
+def test_kasa_recovers_a_full_circle() -> None:
+    a = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    cx, cy, r, rms = kasa_circle(np.stack([3 + 0.2 * np.cos(a), -1 + 0.2 * np.sin(a)], 1))
+    assert (cx, cy, r) == pytest.approx((3, -1, 0.2), abs=1e-9) and rms < 1e-9
+
+
+def test_ground_map_follows_the_terrain_under_clutter() -> None:
+    xyz, _ = scene()
+    gm = GroundMap()
+    gm.add_scan(xyz)
+    for e, n in [(-5.3, 2.2), (7.7, -9.1), (0.4, 0.4)]:
+        assert gm.height(e, n) == pytest.approx(ground(e, n), abs=0.06)
+    assert gm.height(100.0, 100.0) is None
+
+
+def test_finds_stems_and_rejects_undergrowth() -> None:
+    """Over ten scenes: recall of stems within 6 m >= 0.95 (the LiDAR-only target) and
+    precision >= 0.97 (the inventory target), with leafy undergrowth up to 1.8 m present."""
+    hits = near = reported = false = 0
+    rejections: Counter[str] = Counter()
+    for seed in range(10):
+        xyz, stems = scene(seed)
+        gm = GroundMap()
+        gm.add_scan(xyz)
+        gz = gm.heights(xyz[:, 0], xyz[:, 1])
+        sensors = np.broadcast_to(SENSOR, xyz.shape)
+        found = find_stems(xyz, sensors, gz, LidarStemConfig(), rejections)
+        centres = np.array([(f.east_m, f.north_m) for f in found])
+        truth = np.array([c for c, _ in stems])
+        for c, r in stems:
+            if np.hypot(*(c - SENSOR[:2])) <= 6.0:
+                near += 1
+                hits += bool(np.any(np.hypot(*(centres - c).T) < max(r, 0.1)))
+        reported += len(found)
+        false += sum(np.min(np.hypot(*(truth - (f.east_m, f.north_m)).T)) > 0.4 for f in found)
+        for f in found:  # each candidate carries its column, including the breast-height band
+            assert np.any(np.abs(xyz[f.index, 2] - f.ground_z - 1.3) < 0.1)
+    assert hits / near >= 0.95
+    assert 1 - false / reported >= 0.97
+    assert rejections["not_an_arc"] + rejections["not_a_column"] > 0
