@@ -1,17 +1,14 @@
-"""The runtime configuration: one TOML file, every default here in code.
+"""Configuration sections of the base floor (site, recording, replay); defaults in code.
 
-Each later stage adds its own section dataclass to :class:`EdgeConfig`. ``load_config`` rejects
-unknown keys by name; ``EdgeConfig.to_toml`` gives the effective config that is written beside
-every output and embedded in every recording.
+The whole configuration file, with every stage's section, is
+:class:`edge.pipeline.config.EdgeConfig`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
-from edge.tomlconf import from_mapping, load_toml, parse_toml, to_toml
 
 
 @dataclass(frozen=True)
@@ -53,24 +50,3 @@ class ReplayConfig:
 
     reorder_window_s: float = 2.0
     topics: dict[str, str] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class EdgeConfig:
-    site: SiteConfig = field(default_factory=SiteConfig)
-    recording: RecordingConfig = field(default_factory=RecordingConfig)
-    replay: ReplayConfig = field(default_factory=ReplayConfig)
-
-    def to_toml(self) -> str:
-        return to_toml(self)
-
-
-def load_config(path: str | Path | None) -> EdgeConfig:
-    """The config in ``path`` over the defaults; ``None`` gives the defaults."""
-    if path is None:
-        return EdgeConfig()
-    return from_mapping(EdgeConfig, load_toml(path), source=str(path))
-
-
-def parse_config(text: str, source: str = "config.toml") -> EdgeConfig:
-    return from_mapping(EdgeConfig, parse_toml(text, source), source=source)

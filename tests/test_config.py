@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from edge.config import EdgeConfig, load_config, parse_config
+from edge.pipeline.config import EdgeConfig, load_config, parse_config
 from edge.errors import ConfigError
 from edge.rig import load_rig, parse_rig, rotation_rpy_deg
 

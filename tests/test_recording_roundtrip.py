@@ -9,7 +9,8 @@ from pathlib import Path
 from rawstreams import mixed_stream
 
 from drivers.messages import LidarPacket, NmeaSentence
-from edge.config import EdgeConfig, ReplayConfig
+from edge.config import ReplayConfig
+from edge.pipeline.config import EdgeConfig
 from edge.recording import Recorder, ReplayStats, iter_raw, replay
 from edge.recording.layout import ATTACHMENT_CONFIG, ATTACHMENT_RIG
 

@@ -1,0 +1,1 @@
+"""The pipeline floor: the stages wired together, fed message by message."""

@@ -1,0 +1,143 @@
+"""LiDAR packets into deskewed scans in the site frame, grouped into measurement windows.
+
+Rotations are cut at the configured azimuth, held until the pose track covers their last firing
+(GNSS epochs complete one epoch late), decoded in one batch, deskewed point by point and added
+to the ground map. A window of ``window_scans`` consecutive scans is the unit the stem finder and
+measurement work on: a VLP-16 puts only one or two rings on a stem's breast-height band per
+scan, and the vehicle's motion across a window moves them up and down the stem.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.messages import LidarPacket
+from drivers.velodyne import ScanAssembler, VelodyneDecoder
+from edge.perception.ground import GroundMap
+from edge.pose import PoseTrack, lidar_to_site
+from edge.rig import LidarRig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """``min_range_m`` keeps the vehicle's own body out; ``pose_wait_s`` is how long a scan may
+    wait for the pose to cover it before it is dropped (counted as ``no_pose``)."""
+
+    cut_angle_deg: float = 0.0
+    min_range_m: float = 0.8
+    max_range_m: float = 40.0
+    window_scans: int = 5
+    pose_wait_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class Scan:
+    """One rotation in the site frame: points (N, 3), the LiDAR origin at each point's firing
+    (N, 3), and the first/last firing times (int64 ns)."""
+
+    xyz: np.ndarray
+    sensor_xyz: np.ndarray
+    t_first_ns: int
+    t_last_ns: int
+
+
+@dataclass(frozen=True)
+class Window:
+    """Consecutive scans merged: what the stem finder and measurement see."""
+
+    xyz: np.ndarray
+    sensor_xyz: np.ndarray
+    t_first_ns: int
+    t_last_ns: int
+
+    @property
+    def t_mid_ns(self) -> int:
+        return (self.t_first_ns + self.t_last_ns) // 2
+
+
+class LidarIntake:
+    """Data packets in, windows out (``push`` returns the windows it completed)."""
+
+    def __init__(self, rig: LidarRig, track: PoseTrack, ground: GroundMap, config: LidarConfig):
+        self.rig = rig
+        self.track = track
+        self.ground = ground
+        self.config = config
+        self.assembler = ScanAssembler(config.cut_angle_deg)
+        self.decoder = VelodyneDecoder(
+            rig.model, min_range_m=config.min_range_m, max_range_m=config.max_range_m
+        )
+        self.counters: Counter[str] = Counter()
+        self._waiting: deque[list[LidarPacket]] = deque()
+        self._scans: list[Scan] = []
+
+    def push(self, packet: LidarPacket) -> list[Window]:
+        out: list[Window] = []
+        for rotation in self.assembler.push(packet):
+            self._waiting.append(rotation)
+            self.counters["rotations"] += 1
+        out += self._drain(final=False)
+        return out
+
+    def flush(self) -> list[Window]:
+        for rotation in self.assembler.flush():
+            self._waiting.append(rotation)
+        out = self._drain(final=True)
+        if self._scans:
+            out.append(self._window())
+        return out
+
+    def _drain(self, final: bool) -> list[Window]:
+        out: list[Window] = []
+        wait_ns = int(self.config.pose_wait_s * 1e9)
+        while self._waiting:
+            rotation = self._waiting[0]
+            last = rotation[-1].sensor_ns
+            span = self.track.span_ns
+            covered = span is not None and span[1] >= last
+            newest = self._waiting[-1][-1].sensor_ns
+            if not covered and not final and newest - last < wait_ns:
+                break
+            self._waiting.popleft()
+            scan = self._scan(rotation)
+            if scan is None:
+                continue
+            self._scans.append(scan)
+            if len(self._scans) >= self.config.window_scans:
+                out.append(self._window())
+        return out
+
+    def _scan(self, rotation: list[LidarPacket]) -> Scan | None:
+        cloud = self.decoder.decode(rotation)
+        if len(cloud) == 0:
+            self.counters["empty_scan"] += 1
+            return None
+        if not self.track.has_fix:
+            self.counters["no_pose"] += 1
+            return None
+        xyz, origin, valid = lidar_to_site(cloud.xyz, cloud.t_ns, self.track, self.rig)
+        if not valid.any():
+            self.counters["no_pose"] += 1
+            return None
+        self.counters["scans"] += 1
+        self.counters["points"] += int(valid.sum())
+        xyz, origin = xyz[valid], origin[valid]
+        self.ground.add_scan(xyz)
+        t = cloud.t_ns[valid]
+        return Scan(xyz, origin, int(t.min()), int(t.max()))
+
+    def _window(self) -> Window:
+        scans, self._scans = self._scans, []
+        self.counters["windows"] += 1
+        return Window(
+            np.concatenate([s.xyz for s in scans]),
+            np.concatenate([s.sensor_xyz for s in scans]),
+            scans[0].t_first_ns,
+            scans[-1].t_last_ns,
+        )
