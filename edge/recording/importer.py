@@ -4,8 +4,8 @@ NMEA text log, a raw Xbus byte stream, a folder of camera frames, and the rig.
 Each source becomes raw messages through the drivers' own readers, and the sources are merged
 in host-time order into the Recorder, so the result replays like a live recording. Logs without
 receive stamps take their sensor time as host time: NMEA its UTC time (dated from RMC/ZDA, else
-from the pcap's first capture), Xsens its UtcTime, or SampleTimeFine counted from the first
-UtcTime in the stream.
+from the pcap's first capture), Xsens its UtcTime, or SampleTimeFine counted from a frame that
+has both.
 """
 
 from __future__ import annotations
@@ -20,15 +20,12 @@ from pathlib import Path
 
 from drivers import nmea, pcap, xsens
 from drivers.images import ImageFolder, ImageImportError
-from drivers.messages import RawMessage, XbusMessage
+from drivers.messages import RawMessage
 from edge.errors import InputError
 from edge.recording.recorder import Recorder
 from edge.rig import Rig
 
 log = logging.getLogger(__name__)
-
-SAMPLE_TIME_FINE_HZ = 10_000
-_STF_WRAP = 1 << 32
 
 
 @dataclass
@@ -72,41 +69,15 @@ def nmea_messages(path: Path, date: dt.date | None, summary: ImportSummary) -> l
 
 def xsens_messages(path: Path, summary: ImportSummary) -> list[RawMessage]:
     framer = xsens.XbusFramer()
-    frames = list(xsens.read_xbus_stream(_read(path), framer))
-    decoded = []
-    for frame in frames:
-        try:
-            parsed = xsens.parse_frame(frame)
-            data = xsens.decode_mtdata2(parsed.payload) if parsed.mid == xsens.MID_MTDATA2 else None
-        except xsens.XsensError:
-            data = None
-        decoded.append(data)
-    anchor = next(
-        (d for d in decoded if d is not None and d.utc_valid and d.sample_time_fine is not None),
-        None,
-    )
-    if anchor is None:
+    try:
+        frames: list[RawMessage] = list(xsens.read_xbus_log(_read(path), framer=framer))
+    except xsens.XsensTimeError as exc:
         raise InputError(
-            f"{path}: no frame carries a valid UtcTime with SampleTimeFine, so the stream cannot "
-            "be placed in time; enable UtcTime and SampleTimeFine in the MTi's output"
-        )
-    out: list[RawMessage] = []
-    skipped: Counter[str] = Counter({k: v for k, v in framer.counters.items() if k != "frames"})
-    for frame, data in zip(frames, decoded, strict=True):
-        if data is not None and data.utc_valid and data.utc_ns is not None:
-            t = data.utc_ns
-        elif data is not None and data.sample_time_fine is not None:
-            ticks = (data.sample_time_fine - anchor.sample_time_fine) % _STF_WRAP
-            if ticks > _STF_WRAP // 2:
-                ticks -= _STF_WRAP
-            t = anchor.utc_ns + ticks * (1_000_000_000 // SAMPLE_TIME_FINE_HZ)
-        else:
-            skipped["no_time"] += 1
-            continue
-        out.append(XbusMessage(host_ns=t, sensor_ns=t, frame=frame))
-    out.sort(key=lambda m: m.host_ns)
-    summary.skipped["xsens"] = {k: v for k, v in skipped.items() if v}
-    return out
+            f"{path}: {exc}; or enable UtcTime and SampleTimeFine in the MTi's output"
+        ) from exc
+    frames.sort(key=lambda m: m.host_ns)
+    summary.skipped["xsens"] = {k: v for k, v in framer.counters.items() if v and k != "frames"}
+    return frames
 
 
 def image_messages(folder: Path, rig: Rig | None, summary: ImportSummary) -> Iterator[RawMessage]:
