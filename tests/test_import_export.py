@@ -143,7 +143,9 @@ def test_xsens_stream_import_places_frames_in_time(tmp_path) -> None:
 
 def test_xsens_stream_without_utc_is_a_clear_error(tmp_path, capsys) -> None:
     raw = tmp_path / "imu.bin"
-    raw.write_bytes(xbus_stream(5, with_utc_every=10**6)[200:])  # the one UtcTime cut off
+    stream = xbus_stream(5, with_utc_every=10**6)
+    first = next(xsens.read_xbus_stream(stream))
+    raw.write_bytes(stream[len(first) :])  # the only frame with a UtcTime cut off
     assert main(["import", "--xsens", str(raw), "--out", str(tmp_path / "r.mcap")]) == 2
     assert "UtcTime" in capsys.readouterr().err
 
