@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 
-
 @dataclass(frozen=True)
 class SiteConfig:
     """The site frame: ENU tangent plane at ``origin`` = (lat deg, lon deg, ellipsoidal h m);
