@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from edge.pipeline.config import EdgeConfig, load_config, parse_config
 from edge.errors import ConfigError
+from edge.pipeline.config import EdgeConfig, load_config, parse_config
 from edge.rig import load_rig, parse_rig, rotation_rpy_deg
 
 CONTRACT_RIG = """
