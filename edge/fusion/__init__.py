@@ -1,0 +1,14 @@
+"""Per-tree fusion: observations of one stem become one tree with an honest estimate.
+
+- :mod:`edge.fusion.config`: :class:`FusionConfig`, the ``[fusion]`` section of the config.
+- :mod:`edge.fusion.track`: one tree's Kalman state, its systematic floor and its lifecycle.
+- :mod:`edge.fusion.treemap`: :class:`TreeMap`, association, lifecycle and duplicate merging.
+- :mod:`edge.fusion.temporal`: the residual-learning paper's temporal DBH filters.
+- :mod:`edge.fusion.store`: :class:`TreeStore`, the tree map in SQLite (WAL), kill -9 safe.
+"""
+
+from edge.fusion.config import FusionConfig
+from edge.fusion.track import TrackStatus, TreeEstimate
+from edge.fusion.treemap import TreeMap
+
+__all__ = ["FusionConfig", "TrackStatus", "TreeEstimate", "TreeMap"]

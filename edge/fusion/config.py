@@ -1,0 +1,62 @@
+"""The ``[fusion]`` config section: association gates, lifecycle and filter settings.
+
+Plain numbers, strings and Literals only, so :func:`edge.tomlconf.from_mapping` can build it from a
+TOML table (the lead adds it to :class:`edge.config.EdgeConfig` as ``fusion``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from edge.errors import ConfigError
+
+#: names of the DBH estimators a tree may report (see edge.fusion.temporal)
+DbhFilterName = Literal["fusion", "mean", "median", "ema", "kalman_paper"]
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How observations become trees.
+
+    gate_probability: chi-square probability of the association gate on (east, north, dbh), 3 dof;
+        0.9999 gives a squared Mahalanobis distance of 21.1 (stems are tens of cm apart, sigmas a
+        few cm: a wide gate costs nothing and rarely splits a tree).
+    search_radius_m: only tracks within this horizontal distance (m) of an observation are gated;
+        also the cell size of the spatial grid.
+    confirm_hits: observations a tentative track needs to become a confirmed tree.
+    tentative_window_s: a tentative track not confirmed this many seconds (observation time)
+        after its first observation is dropped.
+    merge_probability: chi-square probability (3 dof) under which two tracks whose stem circles
+        overlap are one tree (0.999: squared Mahalanobis distance 16.27).
+    merge_max_distance_m: two tracks further apart than this (m) are never merged.
+    process_sigma_pos_m: process noise of the static model, m per sqrt(second).
+    process_sigma_dbh_cm: process noise of the static model on DBH, cm per sqrt(second).
+    dbh_filter: which estimator gives a tree's reported DBH: "fusion" (the Kalman filter with the
+        systematic floor, the default) or one of the paper's temporal filters.
+    unit_id: the id of this unit (vehicle) in the inventory's ``units`` column.
+    """
+
+    gate_probability: float = 0.9999
+    search_radius_m: float = 1.0
+    confirm_hits: int = 3
+    tentative_window_s: float = 5.0
+    merge_probability: float = 0.999
+    merge_max_distance_m: float = 0.3
+    process_sigma_pos_m: float = 0.0005
+    process_sigma_dbh_cm: float = 0.005
+    dbh_filter: DbhFilterName = "fusion"
+    unit_id: str = "local"
+
+    def __post_init__(self) -> None:
+        for name in ("gate_probability", "merge_probability"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ConfigError(f"fusion.{name} = {getattr(self, name)}: must be in (0, 1)")
+        for name in ("search_radius_m", "tentative_window_s"):
+            if not getattr(self, name) > 0.0:
+                raise ConfigError(f"fusion.{name} = {getattr(self, name)}: must be > 0")
+        for name in ("merge_max_distance_m", "process_sigma_pos_m", "process_sigma_dbh_cm"):
+            if not getattr(self, name) >= 0.0:
+                raise ConfigError(f"fusion.{name} = {getattr(self, name)}: must be >= 0")
+        if self.confirm_hits < 1:
+            raise ConfigError(f"fusion.confirm_hits = {self.confirm_hits}: must be >= 1")

@@ -1,0 +1,110 @@
+"""Synthetic stem observations with a known truth, for the benchmark and the tests.
+
+Each true tree gets one systematic error b ~ N(0, S) drawn once (common to all its scans) and each
+scan an independent error e_i ~ N(0, R_i) with R_i varying by scan, exactly the model that
+edge.fusion.track assumes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.measure.types import StemObservation
+
+T0_NS = 1_780_000_000_000_000_000  # 2026-05-28T... UTC, an arbitrary int64 epoch
+
+
+@dataclass(frozen=True)
+class TrueTree:
+    """A true stem: site ENU position (m) and tape DBH (cm)."""
+
+    tree_id: int
+    east_m: float
+    north_m: float
+    dbh_cm: float
+
+
+def observation(
+    t_ns: int,
+    east_m: float,
+    north_m: float,
+    dbh_cm: float,
+    *,
+    sigma_pos_random_m: float = 0.02,
+    sigma_pos_systematic_m: float = 0.015,
+    sigma_dbh_random_cm: float = 1.0,
+    sigma_dbh_systematic_cm: float = 0.5,
+    based_on: str = "circle+extreme",
+    source: str = "lidar",
+) -> StemObservation:
+    """One StemObservation with isotropic position covariances of the given sigmas."""
+    return StemObservation(
+        t_ns=int(t_ns),
+        east_m=float(east_m),
+        north_m=float(north_m),
+        cov_en_random=np.eye(2) * sigma_pos_random_m**2,
+        cov_en_systematic=np.eye(2) * sigma_pos_systematic_m**2,
+        dbh_cm=float(dbh_cm),
+        sigma_dbh_random_cm=float(sigma_dbh_random_cm),
+        sigma_dbh_systematic_cm=float(sigma_dbh_systematic_cm),
+        ground_z=0.0,
+        n_points=40,
+        arc_deg=120.0,
+        range_m=4.0,
+        based_on=based_on,
+        source=source,
+    )
+
+
+def forest(n_trees: int, rng: np.random.Generator, *, spacing_m: float = 3.0) -> list[TrueTree]:
+    """n_trees on a jittered square grid of ``spacing_m`` metres, DBH 10..60 cm."""
+    side = int(np.ceil(np.sqrt(n_trees)))
+    ij = np.stack(np.unravel_index(np.arange(n_trees), (side, side)), axis=1).astype(float)
+    xy = ij * spacing_m + rng.uniform(-0.3, 0.3, size=(n_trees, 2)) * spacing_m / 3.0
+    dbh = rng.uniform(10.0, 60.0, size=n_trees)
+    return [TrueTree(i + 1, xy[i, 0], xy[i, 1], dbh[i]) for i in range(n_trees)]
+
+
+def scans(
+    trees: list[TrueTree],
+    n_scans: int,
+    rng: np.random.Generator,
+    *,
+    sigma_pos_random_m: float = 0.02,
+    sigma_pos_systematic_m: float = 0.015,
+    sigma_dbh_random_cm: float = 1.0,
+    sigma_dbh_systematic_cm: float = 0.5,
+    scan_period_ns: int = 100_000_000,
+) -> list[list[StemObservation]]:
+    """n_scans batches, each with one observation of every tree (the random sigmas vary between
+    0.5x and 1.5x the given ones from scan to scan; the systematic error is drawn once per tree)."""
+    n = len(trees)
+    truth = np.array([[t.east_m, t.north_m, t.dbh_cm] for t in trees])
+    bias_pos = rng.normal(0.0, sigma_pos_systematic_m, size=(n, 2))
+    bias_dbh = rng.normal(0.0, sigma_dbh_systematic_cm, size=n)
+    batches: list[list[StemObservation]] = []
+    for k in range(n_scans):
+        scale = rng.uniform(0.5, 1.5, size=n)
+        noise_pos = rng.normal(0.0, 1.0, size=(n, 2)) * (sigma_pos_random_m * scale)[:, None]
+        noise_dbh = rng.normal(0.0, 1.0, size=n) * sigma_dbh_random_cm * scale
+        pos = truth[:, :2] + bias_pos + noise_pos
+        dbh = truth[:, 2] + bias_dbh + noise_dbh
+        t_ns = T0_NS + k * scan_period_ns
+        batches.append(
+            [
+                observation(
+                    t_ns,
+                    pos[i, 0],
+                    pos[i, 1],
+                    dbh[i],
+                    sigma_pos_random_m=sigma_pos_random_m * scale[i],
+                    sigma_pos_systematic_m=sigma_pos_systematic_m,
+                    sigma_dbh_random_cm=sigma_dbh_random_cm * scale[i],
+                    sigma_dbh_systematic_cm=sigma_dbh_systematic_cm,
+                )
+                for i in range(n)
+            ]
+        )
+    return batches

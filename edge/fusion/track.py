@@ -1,0 +1,315 @@
+"""One tree's state: a Kalman filter over (east, north, dbh), the systematic floor and the
+lifecycle.
+
+Model. A tree has a fixed true state s = (east m, north m, dbh cm). Observation i of it from one
+scan is z_i = s + b + e_i, where e_i ~ N(0, R_i) is independent between scans (the observation's
+``cov_en_random`` and ``sigma_dbh_random_cm``) and b ~ N(0, S) is common to every scan of the tree
+(``cov_en_systematic``, ``sigma_dbh_systematic_cm``: the stem's non-circularity against the girth
+DBH, a slowly drifting RTK bias, the extrinsic calibration). Position and DBH errors are taken as
+uncorrelated.
+
+- A filterpy ``KalmanFilter`` with F = I (a stem does not move) and a small process noise
+  Q = diag(qp^2, qp^2, qd^2) * dt (``process_sigma_*`` per sqrt(second) of observation time) is
+  updated with the RANDOM covariances only: its covariance P is the error of averaging e_i, which
+  shrinks about as 1/n.
+- The SYSTEMATIC part is not averaged down: the track keeps the information-weighted mean of the
+  observations' systematic covariances, S_bar = sum(w_i S_i) / sum(w_i) with w_i = 1 / (trace of
+  the random position covariance / 2) for position and w_i = 1 / sigma_random_dbh^2 for DBH (the
+  weights the filter gives the observations, so S_bar is the systematic covariance of the filter's
+  weighted mean when every scan sees the same b).
+- The reported covariance is P + S_bar: a floor that 50 correlated observations do not shrink by
+  sqrt(50).
+
+Lifecycle: TENTATIVE on its first observation, CONFIRMED once it holds ``confirm_hits`` associated
+observations, DROPPED (removed from the map) if still tentative ``tentative_window_s`` after its
+first observation. A confirmed tree is never dropped; it can only be merged into another.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from edge.fusion.config import FusionConfig
+from edge.fusion.temporal import apply_filter
+from edge.measure.types import StemObservation
+
+_NS = 1_000_000_000
+
+
+class TrackStatus(enum.Enum):
+    """Lifecycle of a track."""
+
+    TENTATIVE = "tentative"
+    CONFIRMED = "confirmed"
+
+
+@dataclass(frozen=True, eq=False)
+class TreeEstimate:
+    """One confirmed tree as fusion reports it.
+
+    Frame: site ENU metres; cov_en is the (2, 2) horizontal covariance (m^2, random + systematic);
+    dbh_cm and sigma_dbh_cm in centimetres (1-sigma); times int64 ns UTC; units: the unit ids that
+    contributed, sorted.
+    """
+
+    tree_id: int
+    east_m: float
+    north_m: float
+    cov_en: np.ndarray
+    dbh_cm: float
+    sigma_dbh_cm: float
+    n_obs: int
+    based_on: str
+    first_seen_ns: int
+    last_seen_ns: int
+    units: tuple[str, ...]
+
+    @property
+    def sigma_east_m(self) -> float:
+        return float(np.sqrt(self.cov_en[0, 0]))
+
+    @property
+    def sigma_north_m(self) -> float:
+        return float(np.sqrt(self.cov_en[1, 1]))
+
+    @property
+    def rho_en(self) -> float:
+        """Correlation of the east and north errors."""
+        denom = np.sqrt(self.cov_en[0, 0] * self.cov_en[1, 1])
+        return float(self.cov_en[0, 1] / denom) if denom > 0 else 0.0
+
+
+def observation_vector(obs: StemObservation) -> np.ndarray:
+    """(east m, north m, dbh cm) of one observation."""
+    return np.array([obs.east_m, obs.north_m, obs.dbh_cm], dtype=np.float64)
+
+
+def random_covariance(obs: StemObservation) -> np.ndarray:
+    """(3, 3) covariance of an observation's random part (m^2 / cm^2)."""
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = np.asarray(obs.cov_en_random, dtype=np.float64)
+    cov[2, 2] = obs.sigma_dbh_random_cm**2
+    return cov
+
+
+def systematic_covariance(obs: StemObservation) -> np.ndarray:
+    """(3, 3) covariance of an observation's systematic part (m^2 / cm^2)."""
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = np.asarray(obs.cov_en_systematic, dtype=np.float64)
+    cov[2, 2] = obs.sigma_dbh_systematic_cm**2
+    return cov
+
+
+def _weights(r: np.ndarray) -> tuple[float, float]:
+    """Scalar information weights (position, dbh) of a (3, 3) random covariance."""
+    pos_var = max(float(np.trace(r[:2, :2])) / 2.0, 1e-12)
+    dbh_var = max(float(r[2, 2]), 1e-12)
+    return 1.0 / pos_var, 1.0 / dbh_var
+
+
+class Track:
+    """A tree hypothesis: Kalman state, systematic floor, lifecycle, DBH sequence, provenance.
+
+    Build it with :meth:`start` from a first observation, or :meth:`from_state` from a stored one.
+    """
+
+    def __init__(
+        self,
+        track_id: int,
+        x: np.ndarray,
+        p: np.ndarray,
+        *,
+        status: TrackStatus,
+        n_obs: int,
+        first_seen_ns: int,
+        last_seen_ns: int,
+        sys_w_pos: float,
+        sys_sum_pos: np.ndarray,
+        sys_w_dbh: float,
+        sys_sum_dbh: float,
+        dbh_t_ns: np.ndarray,
+        dbh_values_cm: np.ndarray,
+        dbh_sigmas_cm: np.ndarray,
+        based_on: tuple[str, ...],
+        units: tuple[str, ...],
+    ) -> None:
+        self.track_id = track_id
+        self.kf = KalmanFilter(dim_x=3, dim_z=3)
+        self.kf.F = np.eye(3)
+        self.kf.H = np.eye(3)
+        self.kf.x = np.asarray(x, dtype=np.float64).reshape(3, 1).copy()
+        self.kf.P = np.asarray(p, dtype=np.float64).reshape(3, 3).copy()
+        self.status = status
+        self.n_obs = n_obs
+        self.first_seen_ns = first_seen_ns
+        self.last_seen_ns = last_seen_ns
+        self.sys_w_pos = sys_w_pos
+        self.sys_sum_pos = np.asarray(sys_sum_pos, dtype=np.float64).reshape(2, 2).copy()
+        self.sys_w_dbh = sys_w_dbh
+        self.sys_sum_dbh = sys_sum_dbh
+        self._dbh_t: list[int] = [int(t) for t in np.asarray(dbh_t_ns, dtype=np.int64)]
+        self._dbh_values: list[float] = [float(v) for v in dbh_values_cm]
+        self._dbh_sigmas: list[float] = [float(v) for v in dbh_sigmas_cm]
+        self.based_on = based_on
+        self.units = units
+
+    @classmethod
+    def start(cls, track_id: int, obs: StemObservation, config: FusionConfig) -> Track:
+        """A new track from its first observation (tentative unless confirm_hits <= 1)."""
+        r = random_covariance(obs)
+        s = systematic_covariance(obs)
+        w_pos, w_dbh = _weights(r)
+        return cls(
+            track_id,
+            observation_vector(obs),
+            r,
+            status=TrackStatus.CONFIRMED if config.confirm_hits <= 1 else TrackStatus.TENTATIVE,
+            n_obs=1,
+            first_seen_ns=obs.t_ns,
+            last_seen_ns=obs.t_ns,
+            sys_w_pos=w_pos,
+            sys_sum_pos=w_pos * s[:2, :2],
+            sys_w_dbh=w_dbh,
+            sys_sum_dbh=w_dbh * s[2, 2],
+            dbh_t_ns=np.array([obs.t_ns], dtype=np.int64),
+            dbh_values_cm=np.array([obs.dbh_cm]),
+            dbh_sigmas_cm=np.array([obs.sigma_dbh_random_cm]),
+            based_on=_tokens(obs.based_on, obs.source),
+            units=(config.unit_id,),
+        )
+
+    # -- the filter -----------------------------------------------------------------------------
+    @property
+    def x(self) -> np.ndarray:
+        """Filter state (east m, north m, dbh cm), shape (3,)."""
+        return self.kf.x[:, 0]
+
+    @property
+    def p_random(self) -> np.ndarray:
+        """(3, 3) covariance of the filter (random part only)."""
+        return self.kf.P
+
+    @property
+    def s_systematic(self) -> np.ndarray:
+        """(3, 3) systematic floor: the information-weighted mean of the observations' parts."""
+        s = np.zeros((3, 3))
+        s[:2, :2] = self.sys_sum_pos / self.sys_w_pos
+        s[2, 2] = self.sys_sum_dbh / self.sys_w_dbh
+        return s
+
+    def process_noise(self, t_ns: int, config: FusionConfig) -> np.ndarray:
+        """(3, 3) process noise of the static model from the last observation to t_ns."""
+        dt_s = max(0, t_ns - self.last_seen_ns) / _NS
+        qp = config.process_sigma_pos_m**2 * dt_s
+        qd = config.process_sigma_dbh_cm**2 * dt_s
+        return np.diag([qp, qp, qd])
+
+    def update(self, obs: StemObservation, config: FusionConfig) -> None:
+        """Fold in one associated observation: predict to its time, update with its random part,
+        add its systematic part to the floor, advance the lifecycle."""
+        self.kf.predict(Q=self.process_noise(obs.t_ns, config))
+        r = random_covariance(obs)
+        self.kf.update(observation_vector(obs), R=r)
+        s = systematic_covariance(obs)
+        w_pos, w_dbh = _weights(r)
+        self.sys_w_pos += w_pos
+        self.sys_sum_pos = self.sys_sum_pos + w_pos * s[:2, :2]
+        self.sys_w_dbh += w_dbh
+        self.sys_sum_dbh += w_dbh * s[2, 2]
+        self.n_obs += 1
+        self.first_seen_ns = min(self.first_seen_ns, obs.t_ns)
+        self.last_seen_ns = max(self.last_seen_ns, obs.t_ns)
+        self._dbh_t.append(obs.t_ns)
+        self._dbh_values.append(obs.dbh_cm)
+        self._dbh_sigmas.append(obs.sigma_dbh_random_cm)
+        self.based_on = tuple(sorted(set(self.based_on) | set(_tokens(obs.based_on, obs.source))))
+        if self.status is TrackStatus.TENTATIVE and self.n_obs >= config.confirm_hits:
+            self.status = TrackStatus.CONFIRMED
+
+    def absorb(self, other: Track, config: FusionConfig) -> None:
+        """Merge ``other`` (the same tree) into this track: the two filter states are fused as
+        independent estimates (information form), the floors, counts, sequences and provenance
+        are pooled."""
+        info_a = np.linalg.inv(self.kf.P)
+        info_b = np.linalg.inv(other.kf.P)
+        p = np.linalg.inv(info_a + info_b)
+        x = p @ (info_a @ self.x + info_b @ other.x)
+        self.kf.x = x.reshape(3, 1)
+        self.kf.P = 0.5 * (p + p.T)
+        self.sys_w_pos += other.sys_w_pos
+        self.sys_sum_pos = self.sys_sum_pos + other.sys_sum_pos
+        self.sys_w_dbh += other.sys_w_dbh
+        self.sys_sum_dbh += other.sys_sum_dbh
+        self.n_obs += other.n_obs
+        self.first_seen_ns = min(self.first_seen_ns, other.first_seen_ns)
+        self.last_seen_ns = max(self.last_seen_ns, other.last_seen_ns)
+        t = np.array(self._dbh_t + other._dbh_t, dtype=np.int64)
+        values = np.array(self._dbh_values + other._dbh_values)
+        sigmas = np.array(self._dbh_sigmas + other._dbh_sigmas)
+        order = np.argsort(t, kind="stable")
+        self._dbh_t = [int(v) for v in t[order]]
+        self._dbh_values = [float(v) for v in values[order]]
+        self._dbh_sigmas = [float(v) for v in sigmas[order]]
+        self.based_on = tuple(sorted(set(self.based_on) | set(other.based_on)))
+        self.units = tuple(sorted(set(self.units) | set(other.units)))
+        confirmed = TrackStatus.CONFIRMED in (self.status, other.status)
+        if confirmed or self.n_obs >= config.confirm_hits:
+            self.status = TrackStatus.CONFIRMED
+
+    # -- lifecycle and output -------------------------------------------------------------------
+    def expired(self, now_ns: int, config: FusionConfig) -> bool:
+        """True for a tentative track not confirmed within the window (observation time)."""
+        window_ns = int(config.tentative_window_s * _NS)
+        return self.status is TrackStatus.TENTATIVE and now_ns - self.first_seen_ns > window_ns
+
+    @property
+    def dbh_sequence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(t_ns int64, dbh cm, random sigma cm) of every observation, in time order."""
+        return (
+            np.array(self._dbh_t, dtype=np.int64),
+            np.array(self._dbh_values, dtype=np.float64),
+            np.array(self._dbh_sigmas, dtype=np.float64),
+        )
+
+    def estimate(self, config: FusionConfig) -> TreeEstimate:
+        """The reported tree: filter state with the systematic floor added to its covariance.
+
+        With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
+        come from that temporal filter over the DBH sequence instead; the floor is added alike.
+        """
+        x = self.x
+        p = self.kf.P
+        s = self.s_systematic
+        cov = p[:2, :2] + s[:2, :2]
+        cov = 0.5 * (cov + cov.T)
+        dbh = float(x[2])
+        dbh_var_random = float(p[2, 2])
+        if config.dbh_filter != "fusion":
+            _, values, sigmas = self.dbh_sequence
+            dbh, dbh_var_random = apply_filter(config.dbh_filter, values, sigmas)
+        cov.setflags(write=False)
+        return TreeEstimate(
+            tree_id=self.track_id,
+            east_m=float(x[0]),
+            north_m=float(x[1]),
+            cov_en=cov,
+            dbh_cm=dbh,
+            sigma_dbh_cm=float(np.sqrt(dbh_var_random + s[2, 2])),
+            n_obs=self.n_obs,
+            based_on="+".join(self.based_on),
+            first_seen_ns=self.first_seen_ns,
+            last_seen_ns=self.last_seen_ns,
+            units=self.units,
+        )
+
+
+def _tokens(based_on: str, source: str) -> tuple[str, ...]:
+    """Provenance tokens of one observation: its source and the candidates it reconciled."""
+    parts = {p.strip() for p in based_on.split("+") if p.strip()}
+    if source:
+        parts.add(source)
+    return tuple(sorted(parts))

@@ -1,0 +1,360 @@
+"""The tree map: observations in, trees out.
+
+Per batch (one scan's observations):
+1. Gating. For each observation only tracks within ``search_radius_m`` are candidates (a grid hash
+   with that cell size, so the cost does not grow with the number of trees). A pair passes when
+   the squared Mahalanobis distance on (east, north, dbh) is within the chi-square (3 dof) gate of
+   ``gate_probability``. The gate covariance is P + Q + R_new + S_new + S_track: the systematic
+   parts are treated as independent for gating, which is conservative (a drifting pose bias or a
+   view-dependent shape bias does not split a tree).
+2. Assignment. One ``scipy.optimize.linear_sum_assignment`` over the gated squared distances per
+   batch, so one scan's observation goes to at most one tree and vice versa.
+3. Updates of assigned tracks; a new tentative track for each unassigned observation.
+4. Merging of duplicates: two tracks (at least one confirmed) whose stem circles overlap (centre
+   distance below the sum of the radii, and below ``merge_max_distance_m``) and whose states
+   agree within the chi-square (3 dof) gate of ``merge_probability`` (covariance
+   P_a + P_b + S_a + S_b) are one tree; the lower id absorbs the higher.
+5. Lifecycle: tentative tracks older than ``tentative_window_s`` are dropped.
+
+Deterministic: a batch is sorted by (t_ns, east, north, dbh) before use, candidates are visited in
+id order, new ids come from a counter, no set or dict iteration order reaches the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.stats import chi2
+
+from edge.fusion.config import FusionConfig
+from edge.fusion.temporal import DbhSeries
+from edge.fusion.track import (
+    Track,
+    TrackStatus,
+    TreeEstimate,
+    observation_vector,
+    random_covariance,
+    systematic_covariance,
+)
+from edge.measure.types import StemObservation
+
+_BIG = 1e12
+log = logging.getLogger(__name__)
+
+
+def invalid_reason(obs: StemObservation) -> str | None:
+    """Why an observation cannot be fused (None when it can): non-finite or non-positive values,
+    a random covariance that is not positive definite, a systematic one that is not PSD."""
+    values = (obs.east_m, obs.north_m, obs.dbh_cm, obs.sigma_dbh_random_cm)
+    if not all(math.isfinite(v) for v in values) or not math.isfinite(obs.sigma_dbh_systematic_cm):
+        return "non_finite"
+    if obs.dbh_cm <= 0 or obs.sigma_dbh_random_cm <= 0 or obs.sigma_dbh_systematic_cm < 0:
+        return "non_positive_dbh_or_sigma"
+    r = np.asarray(obs.cov_en_random, dtype=np.float64)
+    s = np.asarray(obs.cov_en_systematic, dtype=np.float64)
+    if (
+        r.shape != (2, 2)
+        or s.shape != (2, 2)
+        or not (np.isfinite(r).all() and np.isfinite(s).all())
+    ):
+        return "bad_covariance"
+    for cov, strict in ((r, True), (s, False)):
+        a, b, c, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 0]), float(cov[1, 1])
+        if abs(b - c) > 1e-9 * max(abs(a), abs(d), 1e-30):
+            return "bad_covariance"
+        det = a * d - b * c
+        if strict and not (a > 0 and det > 0):  # positive definite
+            return "bad_covariance"
+        if not strict and not (a >= 0 and d >= 0 and det >= -1e-12 * max(a * d, 1e-30)):
+            return "bad_covariance"  # positive semi-definite
+    return None
+
+
+class _Grid:
+    """A grid hash of track ids by horizontal position (cells of ``cell_m`` metres)."""
+
+    def __init__(self, cell_m: float) -> None:
+        self.cell_m = cell_m
+        self._cells: dict[tuple[int, int], list[int]] = {}
+        self._where: dict[int, tuple[int, int]] = {}
+
+    def cell(self, east_m: float, north_m: float) -> tuple[int, int]:
+        return (math.floor(east_m / self.cell_m), math.floor(north_m / self.cell_m))
+
+    def put(self, track_id: int, east_m: float, north_m: float) -> None:
+        key = self.cell(east_m, north_m)
+        old = self._where.get(track_id)
+        if old == key:
+            return
+        if old is not None:
+            self._cells[old].remove(track_id)
+            if not self._cells[old]:
+                del self._cells[old]
+        self._cells.setdefault(key, []).append(track_id)
+        self._where[track_id] = key
+
+    def remove(self, track_id: int) -> None:
+        key = self._where.pop(track_id, None)
+        if key is not None:
+            self._cells[key].remove(track_id)
+            if not self._cells[key]:
+                del self._cells[key]
+
+    def near(self, east_m: float, north_m: float) -> list[int]:
+        """Ids in the 3 x 3 cells around a point (every track within one cell size), sorted."""
+        cx, cy = self.cell(east_m, north_m)
+        found: list[int] = []
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                found.extend(self._cells.get((cx + dx, cy + dy), ()))
+        return sorted(found)
+
+
+class TreeMap:
+    """All tracks of one unit, updated batch by batch with :meth:`update`.
+
+    ``batches`` counts the batches applied and ``clock_ns`` is the latest observation time seen:
+    together with the tracks and ``next_id`` they are the whole state (see edge.fusion.store).
+    """
+
+    def __init__(self, config: FusionConfig | None = None) -> None:
+        self.config = config or FusionConfig()
+        self.gate_d2 = float(chi2.ppf(self.config.gate_probability, 3))
+        self.merge_d2 = float(chi2.ppf(self.config.merge_probability, 3))
+        self._tracks: dict[int, Track] = {}
+        self._grid = _Grid(self.config.search_radius_m)
+        self.next_id = 1
+        self.batches = 0
+        self.clock_ns: int | None = None
+        self.last_removed: list[int] = []
+        #: observations skipped as unusable, by reason (see :func:`invalid_reason`)
+        self.skipped: Counter[str] = Counter()
+        self._dirty: set[int] = set()
+        self._removed: set[int] = set()
+        self._tentative: set[int] = set()
+
+    # -- state access (used by the store) -------------------------------------------------------
+    def tracks(self) -> list[Track]:
+        """Every track, tentative ones included, in id order."""
+        return [self._tracks[i] for i in sorted(self._tracks)]
+
+    def track(self, track_id: int) -> Track:
+        """The track with this id (KeyError if there is none)."""
+        return self._tracks[track_id]
+
+    def restore(
+        self, tracks: Iterable[Track], *, next_id: int, batches: int, clock_ns: int | None
+    ) -> None:
+        """Replace the state with stored tracks and counters."""
+        self._tracks = {}
+        self._tentative = set()
+        self._grid = _Grid(self.config.search_radius_m)
+        for track in tracks:
+            self._tracks[track.track_id] = track
+            self._grid.put(track.track_id, track.x[0], track.x[1])
+            if track.status is TrackStatus.TENTATIVE:
+                self._tentative.add(track.track_id)
+        self.next_id = next_id
+        self.batches = batches
+        self.clock_ns = clock_ns
+        self._dirty.clear()
+        self._removed.clear()
+
+    def drain_changes(self) -> tuple[list[int], list[int]]:
+        """Ids of tracks changed and removed since the last call (sorted), for the store."""
+        changed = sorted(i for i in self._dirty if i in self._tracks)
+        removed = sorted(i for i in self._removed if i not in self._tracks)
+        self._dirty.clear()
+        self._removed.clear()
+        return changed, removed
+
+    # -- the update -----------------------------------------------------------------------------
+    def update(self, observations: Sequence[StemObservation]) -> list[int]:
+        """Fold in one batch of observations; returns the sorted ids of confirmed trees whose
+        estimate changed (``last_removed`` then lists confirmed trees merged away).
+
+        An unusable observation (:func:`invalid_reason`) is skipped, counted in ``skipped`` and
+        logged; the rest of the batch is fused."""
+        touched: set[int] = set()
+        removed_confirmed: set[int] = set()
+        usable = []
+        for obs in observations:
+            reason = invalid_reason(obs)
+            if reason is None:
+                usable.append(obs)
+            else:
+                self.skipped[reason] += 1
+                log.warning("skipped an observation at t_ns=%d: %s", obs.t_ns, reason)
+        if usable:
+            batch = sorted(
+                usable, key=lambda o: (o.t_ns, o.east_m, o.north_m, o.dbh_cm, o.n_points)
+            )
+            now = max(o.t_ns for o in batch)
+            self.clock_ns = now if self.clock_ns is None else max(self.clock_ns, now)
+            assigned = self._associate(batch)
+            for i, obs in enumerate(batch):
+                track_id = assigned.get(i)
+                if track_id is None:
+                    track_id = self.next_id
+                    self.next_id += 1
+                    self._tracks[track_id] = Track.start(track_id, obs, self.config)
+                    if self._tracks[track_id].status is TrackStatus.TENTATIVE:
+                        self._tentative.add(track_id)
+                else:
+                    self._tracks[track_id].update(obs, self.config)
+                track = self._tracks[track_id]
+                self._grid.put(track_id, track.x[0], track.x[1])
+                touched.add(track_id)
+            removed_confirmed |= self._merge(sorted(touched), touched)
+            for track_id in touched:
+                if self._tracks[track_id].status is TrackStatus.CONFIRMED:
+                    self._tentative.discard(track_id)
+        self._drop_expired()
+        self.batches += 1
+        self._dirty |= touched
+        self.last_removed = sorted(removed_confirmed)
+        return sorted(
+            i
+            for i in touched
+            if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED
+        )
+
+    def _associate(self, batch: Sequence[StemObservation]) -> dict[int, int]:
+        """Batch index -> track id, by gate and one global assignment."""
+        pairs_obs: list[int] = []
+        pairs_track: list[int] = []
+        for i, obs in enumerate(batch):
+            for track_id in self._grid.near(obs.east_m, obs.north_m):
+                pairs_obs.append(i)
+                pairs_track.append(track_id)
+        if not pairs_obs:
+            return {}
+        tracks = [self._tracks[t] for t in pairs_track]
+        obs_list = [batch[i] for i in pairs_obs]
+        z = np.array([observation_vector(o) for o in obs_list])
+        x = np.array([t.x for t in tracks])
+        cov = np.array(
+            [
+                t.p_random
+                + t.process_noise(o.t_ns, self.config)
+                + t.s_systematic
+                + random_covariance(o)
+                + systematic_covariance(o)
+                for t, o in zip(tracks, obs_list, strict=True)
+            ]
+        )
+        nu = z - x
+        horiz = np.hypot(nu[:, 0], nu[:, 1])
+        d2 = np.einsum("ki,ki->k", nu, np.linalg.solve(cov, nu[:, :, None])[:, :, 0])
+        ok = (d2 <= self.gate_d2) & (horiz <= self.config.search_radius_m)
+        if not ok.any():
+            return {}
+        pairs_obs_a = np.asarray(pairs_obs)[ok]
+        pairs_track_a = np.asarray(pairs_track)[ok]
+        d2_ok = d2[ok]
+        rows, row_idx = np.unique(pairs_obs_a, return_inverse=True)
+        cols, col_idx = np.unique(pairs_track_a, return_inverse=True)
+        n_rows = rows.size
+        graph = coo_matrix(
+            (np.ones(d2_ok.size), (row_idx, n_rows + col_idx)),
+            shape=(n_rows + cols.size, n_rows + cols.size),
+        )
+        _, labels = connected_components(graph, directed=False)
+        assigned: dict[int, int] = {}
+        # one assignment per connected group of gated pairs (same result as one global one)
+        pair_label = labels[row_idx]
+        order = np.argsort(pair_label, kind="stable")
+        splits = np.flatnonzero(np.diff(pair_label[order])) + 1
+        for group in np.split(order, splits):
+            g_rows, g_r = np.unique(row_idx[group], return_inverse=True)
+            g_cols, g_c = np.unique(col_idx[group], return_inverse=True)
+            cost = np.full((g_rows.size, g_cols.size), _BIG)
+            cost[g_r, g_c] = d2_ok[group]
+            r_sel, c_sel = linear_sum_assignment(cost)
+            for r, c in zip(r_sel, c_sel, strict=True):
+                if cost[r, c] < _BIG:
+                    assigned[int(rows[g_rows[r]])] = int(cols[g_cols[c]])
+        return assigned
+
+    def _consistent(self, a: Track, b: Track) -> bool:
+        """Two tracks, at least one confirmed, are one tree: their stem circles overlap (two real
+        stems cannot), they are within ``merge_max_distance_m`` and their states agree within the
+        merge gate. Two tentative tracks are never merged (their sigmas are too wide to tell
+        neighbours apart); a tentative one next to a confirmed tree is folded into it."""
+        if a.status is TrackStatus.TENTATIVE and b.status is TrackStatus.TENTATIVE:
+            return False
+        diff = a.x - b.x
+        distance = math.hypot(diff[0], diff[1])
+        radii_m = max(a.x[2] + b.x[2], 0.0) / 200.0
+        if distance > min(self.config.merge_max_distance_m, radii_m):
+            return False
+        cov = a.p_random + b.p_random + a.s_systematic + b.s_systematic
+        return float(diff @ np.linalg.solve(cov, diff)) <= self.merge_d2
+
+    def _merge(self, candidates: list[int], touched: set[int]) -> set[int]:
+        """Merge duplicate tracks around the touched ones; returns confirmed ids merged away."""
+        removed: set[int] = set()
+        for track_id in candidates:
+            track = self._tracks.get(track_id)
+            if track is None:
+                continue
+            for other_id in self._grid.near(track.x[0], track.x[1]):
+                if other_id == track_id or other_id not in self._tracks:
+                    continue
+                other = self._tracks[other_id]
+                if not self._consistent(track, other):
+                    continue
+                keep, gone = (track, other) if track_id < other_id else (other, track)
+                if gone.status is TrackStatus.CONFIRMED:
+                    removed.add(gone.track_id)
+                keep.absorb(gone, self.config)
+                self._remove(gone.track_id)
+                self._grid.put(keep.track_id, keep.x[0], keep.x[1])
+                touched.discard(gone.track_id)
+                touched.add(keep.track_id)
+                if gone is track:
+                    break
+                track = keep
+        return removed
+
+    def _remove(self, track_id: int) -> None:
+        del self._tracks[track_id]
+        self._tentative.discard(track_id)
+        self._grid.remove(track_id)
+        self._removed.add(track_id)
+        self._dirty.discard(track_id)
+
+    def _drop_expired(self) -> None:
+        if self.clock_ns is None:
+            return
+        expired = [
+            i
+            for i in sorted(self._tentative)
+            if self._tracks[i].expired(self.clock_ns, self.config)
+        ]
+        for track_id in expired:
+            self._remove(track_id)
+
+    # -- output ---------------------------------------------------------------------------------
+    def trees(self) -> list[TreeEstimate]:
+        """The confirmed trees, in id order."""
+        return [t.estimate(self.config) for t in self.tracks() if t.status is TrackStatus.CONFIRMED]
+
+    def dbh_series(self) -> list[DbhSeries]:
+        """Each confirmed tree's DBH sequence with the default fusion's estimate (no truth)."""
+        out: list[DbhSeries] = []
+        for t in self.tracks():
+            if t.status is TrackStatus.CONFIRMED:
+                _, values, sigmas = t.dbh_sequence
+                out.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2])))
+        return out
+
+    def __len__(self) -> int:
+        return sum(1 for t in self._tracks.values() if t.status is TrackStatus.CONFIRMED)

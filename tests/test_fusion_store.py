@@ -1,0 +1,150 @@
+"""The tree map in SQLite: exact round trip, and a process killed with SIGKILL mid-run then
+restarted ends with the same map as an uninterrupted run (no duplicates)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.fusion import FusionConfig, TreeMap
+from edge.fusion.store import StoreError, TreeStore
+from edge.fusion.synthetic import forest, scans
+from edge.outputs.inventory import format_inventory, rows_from_trees
+
+REPO = Path(__file__).resolve().parents[1]
+ORIGIN = (47.0, 8.0, 400.0)
+N_TREES = 40
+N_SCANS = 60
+
+RUNNER = textwrap.dedent(
+    f"""
+    import sys, time
+    import numpy as np
+    from edge.fusion.store import TreeStore
+    from edge.fusion.synthetic import forest, scans
+
+    db, slow = sys.argv[1], sys.argv[2] == "slow"
+    rng = np.random.default_rng(42)
+    batches = scans(forest({N_TREES}, rng, spacing_m=1.0), {N_SCANS}, rng)
+    with TreeStore(db) as store:
+        treemap = store.load()
+        for k in range(treemap.batches, len(batches)):
+            treemap.update(batches[k])
+            store.save(treemap)
+            print(k, flush=True)
+            if slow:
+                time.sleep(0.05)
+    print("done", flush=True)
+    """
+)
+
+
+def _batches():
+    rng = np.random.default_rng(42)
+    return scans(forest(N_TREES, rng, spacing_m=1.0), N_SCANS, rng)
+
+
+def _csv(treemap: TreeMap) -> bytes:
+    return format_inventory(rows_from_trees(treemap.trees(), ORIGIN)).encode()
+
+
+def test_save_load_round_trip_continues_exactly(tmp_path):
+    batches = _batches()
+    straight = TreeMap()
+    for batch in batches:
+        straight.update(batch)
+    db = tmp_path / "map.sqlite"
+    with TreeStore(db) as store:
+        first = store.load()
+        for k, batch in enumerate(batches[:25]):
+            first.update(batch)
+            store.save(first, cursor=f"scan-{k}")
+    with TreeStore(db) as store:
+        resumed = store.load()
+        assert resumed.batches == 25 and store.cursor == "scan-24"
+        assert [t.track_id for t in resumed.tracks()] == [t.track_id for t in first.tracks()]
+        for a, b in zip(resumed.tracks(), first.tracks(), strict=True):
+            assert np.array_equal(a.x, b.x) and np.array_equal(a.p_random, b.p_random)
+            assert a.status is b.status and a.n_obs == b.n_obs
+        for batch in batches[25:]:
+            resumed.update(batch)
+            store.save(resumed)
+    assert _csv(resumed) == _csv(straight)
+    assert len(straight.trees()) == N_TREES
+    with TreeStore(db) as store:
+        assert _csv(store.load()) == _csv(straight)
+        assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_save_all_replaces_the_stored_state(tmp_path):
+    batches = _batches()
+    treemap = TreeMap(FusionConfig())
+    for batch in batches[:5]:
+        treemap.update(batch)
+    with TreeStore(tmp_path / "a.sqlite") as store:
+        store.save_all(treemap)
+        assert _csv(store.load()) == _csv(treemap)
+
+
+def test_sigkill_mid_run_then_restart_gives_the_uninterrupted_map(tmp_path):
+    script = tmp_path / "runner.py"
+    script.write_text(RUNNER)
+    db = tmp_path / "map.sqlite"
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(db), "slow"],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=REPO,
+    )
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.strip() != "done" and int(line) >= 15:
+            break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    proc.stdout.close()
+    assert proc.returncode == -signal.SIGKILL
+    with TreeStore(db) as store:
+        done = store.load().batches
+    assert 16 <= done < N_SCANS  # killed mid-run, after some committed batches
+    rerun = subprocess.run(
+        [sys.executable, str(script), str(db), "fast"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=120,
+        check=True,
+    )
+    lines = rerun.stdout.split()
+    assert lines[0] == str(done) and lines[-1] == "done"  # resumed where the store was
+    straight = TreeMap()
+    for batch in _batches():
+        straight.update(batch)
+    with TreeStore(db) as store:
+        restarted = store.load()
+    assert len(restarted.trees()) == N_TREES  # no duplicates
+    assert _csv(restarted) == _csv(straight)
+
+
+def test_a_file_that_is_not_a_store_is_a_clear_error(tmp_path):
+    bad = tmp_path / "inventory.csv"
+    bad.write_bytes(b"tree_id,latitude\n1,2\n" * 100)
+    with pytest.raises(StoreError, match=r"inventory\.csv"):
+        TreeStore(bad).load()
+    other = tmp_path / "other.sqlite"
+    with sqlite3.connect(other) as db:
+        db.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+        db.execute("INSERT INTO meta VALUES ('schema_version', '999')")
+    with pytest.raises(StoreError, match="schema 999"):
+        TreeStore(other)
