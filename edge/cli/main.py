@@ -15,7 +15,7 @@ from edge import __version__
 from edge.errors import EdgeError, InputError
 
 #: subcommand modules under edge.cli, each with register(subparsers)
-COMMANDS = ("demo", "info", "importer", "export", "replay", "evaluate")
+COMMANDS = ("demo", "info", "importer", "export", "replay", "evaluate", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
