@@ -1,0 +1,340 @@
+"""measure_stem: one stem candidate's points -> a breast-height observation with its budget.
+
+Steps: local ground -> breast-height band (and neighbouring slices) -> algebraic + robust
+geometric circle fit -> quality gates -> extreme-points and slices candidates -> reconciliation
+(chi-square gate by default) -> per-stage uncertainty budget -> optional residual correction.
+Frames: site ENU metres; DBH in cm; every sigma is 1-sigma.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.measure import uncertainty as unc
+from edge.measure.circle import (
+    CircleFit,
+    circle_residuals,
+    fit_robust,
+)
+from edge.measure.cluster import main_cluster
+from edge.measure.config import MeasureConfig
+from edge.measure.correction import IDENTITY, Corrector
+from edge.measure.errors import MeasureError
+from edge.measure.extreme import ExtremeEstimate, extreme_points_diameter, ring_labels
+from edge.measure.gates import (
+    arc_coverage,
+    arc_degrees,
+    inner_circle,
+    radius_plausibility,
+    sector_occupancy,
+    slice_agreement,
+    too_few_points,
+)
+from edge.measure.ground import local_ground
+from edge.measure.reconcile import reconcile
+from edge.measure.slices import Band, breast_height_band, neighbour_slices
+from edge.measure.types import Rejection, StemObservation, StemPoints
+
+__all__ = ["MeasureConfig", "measure_stem"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One DBH candidate: value (cm), centre (EN m) and its per-stage parts."""
+
+    name: str
+    dbh_cm: float
+    centre: np.ndarray
+    var_lidar: float  # cm^2
+    var_fit: float  # cm^2
+    kind: str  # "circle" | "extreme": which shape-error model applies
+    excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
+    cov_lidar: np.ndarray  # m^2
+    cov_fit: np.ndarray  # m^2
+
+
+def _validate(points: StemPoints) -> tuple[np.ndarray, np.ndarray]:
+    xyz = np.asarray(points.xyz, dtype=np.float64)
+    sensor = np.asarray(points.sensor_xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or sensor.shape != xyz.shape:
+        raise MeasureError(
+            f"StemPoints.xyz and sensor_xyz must both be (N, 3), got {xyz.shape} and {sensor.shape}"
+        )
+    good = np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(sensor), axis=1)
+    return xyz[good], sensor[good]
+
+
+def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig) -> CircleFit:
+    fit, _ = fit_robust(
+        xy, z, z_ref, sensor_xy, range_sigma_m=points.range_sigma_m,
+        angle_sigma_rad=points.angle_sigma_rad, beam_divergence_rad=cfg.beam_divergence_rad,
+        loss=cfg.robust_loss, f_scale_sigmas=cfg.f_scale_sigmas,
+        lean_prior_sigma=cfg.lean_prior_sigma, inlier_sigmas=cfg.inlier_sigmas,
+        algebraic=cfg.algebraic,
+    )
+    return fit
+
+
+def _circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> _Candidate:
+    dbh = 200.0 * fit.radius
+    var_lidar = 4e4 * fit.cov_nominal[2, 2]
+    # the errors-in-variables bias of a geometric fit with noise along the rays, of order
+    # sigma^2 / R in radius (second order, not removed by the fit), counted as uncertainty
+    eiv = range_sigma_m**2 / max(fit.radius, 0.02)
+    var_fit = max(0.0, 4e4 * fit.cov[2, 2] - var_lidar) + 4e4 * eiv**2
+    excess = unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m, fit.weights.sum() - 3)
+    cov_lidar = fit.cov_nominal[:2, :2]
+    return _Candidate(name, dbh, fit.centre.copy(), var_lidar, var_fit, "circle",
+                      excess / max(fit.radius, 1e-3), cov_lidar,
+                      unc.psd(fit.cov[:2, :2] - cov_lidar))
+
+
+def _extreme_candidate(ext: ExtremeEstimate) -> _Candidate:
+    return _Candidate(
+        "extreme", 200.0 * ext.radius_m, ext.centre_en, 4e4 * ext.var_radius, 0.0, "extreme",
+        0.0, ext.cov_centre, np.zeros((2, 2)),
+    )
+
+
+def measure_stem(
+    points: StemPoints, config: MeasureConfig | None = None, corrector: Corrector = IDENTITY
+) -> StemObservation | Rejection:
+    """Measure one stem at breast height from one scan's candidate points.
+
+    Returns a StemObservation (position at 1.3 m above the local ground, DBH cm, both with their
+    random and systematic uncertainty and the per-stage budget) or a Rejection naming the gate
+    that failed (see edge.measure.gates). Raises MeasureError only for malformed arrays.
+    """
+    cfg = config or MeasureConfig()
+    xyz, sensor = _validate(points)
+    if (reason := too_few_points(len(xyz), cfg.min_points)) is not None:
+        return Rejection(reason, f"{len(xyz)} finite points in the candidate")
+    xy_all, sxy_all = xyz[:, :2], sensor[:, :2]
+
+    # --- local ground ------------------------------------------------------------------------
+    if points.ground_z is not None:
+        ground_z, ground_sigma, ground_measured = float(points.ground_z), 0.0, False
+    else:
+        centre0 = np.median(xy_all, axis=0)
+        r0 = float(np.clip(np.median(np.linalg.norm(xy_all - centre0, axis=1)), 0.05, 0.5))
+        est = local_ground(
+            xyz, centre0, 2 * r0, inner_margin_m=cfg.ground_inner_margin_m,
+            outer_radius_m=cfg.ground_outer_radius_m, quantile=cfg.ground_quantile,
+            min_points=cfg.ground_min_points,
+        )
+        if est is None:
+            return Rejection("no_ground", "no ground_z given and no ground points around the stem")
+        ground_z, ground_sigma, ground_measured = est.z, est.sigma_m, True
+    height = xyz[:, 2] - ground_z
+    z_ref = ground_z + cfg.breast_height_m
+
+    # --- breast-height band and circle fit -----------------------------------------------------
+    band = breast_height_band(
+        height, breast_height_m=cfg.breast_height_m, half_width_m=cfg.band_half_width_m,
+        max_half_width_m=cfg.max_band_half_width_m, min_points=cfg.min_band_points,
+    )
+    if (reason := too_few_points(band.n, cfg.min_band_points)) is not None:
+        detail = f"{band.n} points in the band {band.low_m:.2f}-{band.high_m:.2f} m"
+        return Rejection(reason, detail)
+    # the stem's own points: the largest connected cluster in the slice range
+    in_range = (height >= min(cfg.slice_low_m, band.low_m) - cfg.ring_margin_m) & (
+        height <= max(cfg.slice_high_m, band.high_m) + cfg.ring_margin_m)
+    eps = max(cfg.cluster_eps_m, cfg.cluster_eps_sigmas * points.range_sigma_m)
+    own = np.zeros(len(xyz), dtype=bool)
+    own[np.flatnonzero(in_range)[main_cluster(xy_all[in_range], eps)]] = True
+    band = Band(band.mask & own, band.low_m, band.high_m)
+    if (reason := too_few_points(band.n, cfg.min_band_points)) is not None:
+        return Rejection(reason, f"{band.n} points in the band's main cluster")
+    bxy, bz, bsxy = xy_all[band.mask], xyz[band.mask, 2], sxy_all[band.mask]
+    try:
+        fit = _fit(bxy, bz, z_ref, bsxy, points, cfg)
+    except MeasureError as exc:
+        return Rejection("fit_failed", str(exc))
+    tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
+    inl = np.abs(circle_residuals(fit, bxy, bz)) < tol
+    ixy = bxy[inl]
+    arc = arc_degrees(ixy, fit.centre)
+    for reason in (
+        too_few_points(int(inl.sum()), cfg.min_points),
+        arc_coverage(arc, cfg.min_arc_deg),
+        sector_occupancy(ixy, fit.centre, cfg.sector_deg, cfg.min_sectors),
+        inner_circle(bxy, fit.centre, fit.radius, cfg.inner_circle_frac,
+                     cfg.inner_circle_max_frac_points),
+    ):
+        if reason is not None:
+            return Rejection(reason, f"circle r={fit.radius:.3f} m, arc {arc:.0f} deg")
+    candidates = [_circle_candidate("circle", fit, points.range_sigma_m)]
+
+    # --- neighbouring slices: agreement gate and the "slices" candidate ------------------------
+    sl_range = (height >= cfg.slice_low_m) & (height < cfg.slice_high_m)
+    resid_all = circle_residuals(fit, xy_all, xyz[:, 2])
+    stem_pts = sl_range & own & (np.abs(resid_all) < tol)
+    sl_dbh, sl_sig = [], []
+    for sl in neighbour_slices(height, low_m=cfg.slice_low_m, high_m=cfg.slice_high_m,
+                               slice_height_m=cfg.slice_height_m):
+        m = sl.mask & stem_pts
+        if m.sum() < cfg.min_slice_points:
+            continue
+        try:
+            f = _fit(xy_all[m], xyz[m, 2], ground_z + sl.centre_m, sxy_all[m], points, cfg)
+        except MeasureError:
+            continue
+        sl_dbh.append(200 * f.radius)
+        sl_sig.append(200 * np.sqrt(max(f.cov[2, 2], f.cov_nominal[2, 2])))
+    if (reason := slice_agreement(np.array(sl_dbh), np.array(sl_sig), cfg.slice_alpha)):
+        return Rejection(reason, f"slice DBHs {np.round(sl_dbh, 1).tolist()} cm")
+    outside = stem_pts & ~band.mask
+    if outside.sum() >= cfg.min_band_points:
+        try:
+            f = _fit(xy_all[outside], xyz[outside, 2], z_ref, sxy_all[outside], points, cfg)
+            if 0.5 * cfg.min_dbh_cm < 200 * f.radius < 2 * cfg.max_dbh_cm:
+                candidates.append(_circle_candidate("slices", f, points.range_sigma_m))
+        except MeasureError:
+            pass
+
+    # --- extreme points ----------------------------------------------------------------------
+    # whole rings whose median height is in the slice range (a ring's sides lie higher or lower
+    # than its front, so cutting by height would narrow its silhouette)
+    rings = ring_labels(xyz, sensor, cfg.ring_gap_rad)
+    ring_pts = own & (np.abs(resid_all) < tol)
+    ids, inv = np.unique(rings, return_inverse=True)
+    med_h = np.array([np.median(height[rings == i]) for i in ids])
+    ring_ok = ((med_h >= cfg.slice_low_m) & (med_h < cfg.slice_high_m))[inv]
+    ring_pts &= ring_ok
+    try:
+        ext = extreme_points_diameter(
+            xy_all[ring_pts], sxy_all[ring_pts], rings[ring_pts], fit.centre,
+            range_sigma_m=points.range_sigma_m, angle_sigma_rad=points.angle_sigma_rad,
+            beam_divergence_rad=cfg.beam_divergence_rad,
+            occluder_xy=xy_all[in_range & ~own],
+        )
+        candidates.append(_extreme_candidate(ext))
+    except MeasureError:
+        ext = None
+
+    # --- reconciliation ----------------------------------------------------------------------
+    names = [c.name for c in candidates]
+    dbh = np.array([c.dbh_cm for c in candidates])
+    ref = float(np.median(dbh))  # shape sigmas scale with the stem, not with a wild candidate
+    c_shape = ref**2 * (np.array([[
+        unc.shape_rel_cov(a.kind, b.kind, arc, cfg.shape_harmonic_rms) for b in candidates]
+        for a in candidates]) + np.diag([c.excess_rel**2 for c in candidates]))
+    # noise: circle and slices use disjoint points; the extreme points share theirs and the
+    # azimuth sampling with both, counted as fully correlated (conservative)
+    s_noise = np.sqrt([c.var_lidar + c.var_fit for c in candidates])
+    kinds = np.array([c.kind == "extreme" for c in candidates])
+    c_noise = np.where(kinds[:, None] != kinds[None, :], np.outer(s_noise, s_noise), 0.0)
+    c_noise += np.diag(s_noise**2)
+    rec = reconcile(names, dbh, c_noise + c_shape, rule=cfg.reconcile_rule,
+                    alpha=cfg.reconcile_alpha)
+    idx = [names.index(n) for n in rec.used]
+    w = np.array([rec.weights[n] for n in rec.used])
+    used = [candidates[i] for i in idx]
+    dbh_cm = rec.value
+    if (reason := radius_plausibility(dbh_cm, cfg.min_dbh_cm, cfg.max_dbh_cm)) is not None:
+        return Rejection(reason, f"DBH {dbh_cm:.1f} cm")
+    centre = np.sum([wi * c.centre for wi, c in zip(w, used, strict=True)], axis=0)
+
+    # --- budget --------------------------------------------------------------------------------
+    sensor_c = sensor[band.mask].mean(axis=0)
+    view = centre - sensor_c[:2]
+    range_m = float(np.linalg.norm(view))
+    view = view / max(range_m, 1e-9)
+    var = {s: 0.0 for s in unc.STAGES}
+    cov = {s: np.zeros((2, 2)) for s in unc.STAGES}
+    # noise parts with the same correlation structure as in the reconciliation
+    corr = np.where(kinds[:, None] != kinds[None, :], 1.0, 0.0)[np.ix_(idx, idx)] + np.eye(len(idx))
+    s_lidar = np.sqrt([c.var_lidar for c in used])
+    s_fit = np.sqrt([c.var_fit for c in used])
+    var["lidar"] = float((w * s_lidar) @ corr @ (w * s_lidar))
+    var["fit"] = float((w * s_fit) @ corr @ (w * s_fit))
+    shape_sub = c_shape[np.ix_(idx, idx)]
+    var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
+    # candidates that agree less well than their sigmas say are evidence of a model discrepancy
+    # beyond the prior (PDG scale factor S^2 = chi2 / dof where > 1), booked on "shape"
+    if cfg.scale_by_disagreement and rec.dof >= 1 and rec.chi2 > rec.dof:
+        var["shape"] += (rec.chi2 / rec.dof - 1) * rec.sigma**2
+    # correlated pairs bounded by (C_i + C_j) / 2 (S_i S_j + S_j S_i <= C_i + C_j)
+    for stage, attr in (("lidar", "cov_lidar"), ("fit", "cov_fit")):
+        cov[stage] = sum(
+            w[a] * w[b] * corr[a, b] * 0.5 * (getattr(used[a], attr) + getattr(used[b], attr))
+            for a in range(len(used)) for b in range(len(used))
+        ) + np.zeros((2, 2))
+    s_shape_m = np.sqrt(var["shape"]) / 200.0  # radius error moves the centre along the view
+    cov["shape"] = unc.view_cov(view, s_shape_m, 0.5 * s_shape_m)
+    cov["extrinsic"], s_ext = unc.extrinsic_terms(
+        view, range_m, z_ref - float(sensor_c[2]), points.extrinsic_sigma_xyz_m,
+        points.extrinsic_sigma_rpy_rad, cfg.taper_cm_per_m,
+    )
+    var["extrinsic"] = s_ext**2
+    s_seg_d, s_seg_p = unc.segmentation_terms(points.seg_uncertainty, dbh_cm, cfg.seg_dbh_gain,
+                                              cfg.seg_pos_gain)
+    var["segmentation"] = s_seg_d**2
+    cov["segmentation"] = s_seg_p**2 * np.eye(2)
+    pose_rand, pose_sys = unc.pose_terms(points.pose_cov_en, points.pose_bias_cov_en,
+                                         points.heading_sigma_rad, view, range_m)
+    cov["pose"] = pose_rand + pose_sys
+
+    # --- features and correction ----------------------------------------------------------------
+    by_name = {c.name: c.dbh_cm for c in candidates}
+    features = {
+        "arc_deg": arc,
+        "n_points": float(len(xyz)),
+        "n_band_points": float(band.n),
+        "n_inliers": float(inl.sum()),
+        "n_rings": float(ext.n_rings if ext else 0),
+        "range_m": range_m,
+        "view_azimuth_rad": float(np.arctan2(view[0], view[1])),
+        "band_half_width_m": 0.5 * (band.high_m - band.low_m),
+        "residual_rms_m": fit.residual_rms_m,
+        "nominal_rms_m": fit.nominal_rms_m,
+        "excess_residual_m": unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m,
+                                                   fit.weights.sum() - 3),
+        "lean_east": float(fit.params[3]),
+        "lean_north": float(fit.params[4]),
+        "circle_dbh_cm": by_name["circle"],
+        "extreme_dbh_cm": by_name.get("extreme", float("nan")),
+        "slices_dbh_cm": by_name.get("slices", float("nan")),
+        **{f"{c.name}_sigma_cm": float(np.sqrt(c_noise[i, i] + c_shape[i, i]))
+           for i, c in enumerate(candidates)},
+        "azimuth_step_rad": ext.azimuth_step_rad if ext else float("nan"),
+        "half_width_rad": ext.half_width_rad if ext else float("nan"),
+        "chi2": rec.chi2,
+        "n_rejected_candidates": float(len(rec.rejected)),
+        "ground_measured": float(ground_measured),
+        "seg_uncertainty": float(points.seg_uncertainty),
+        "detection_score": float(points.detection_score),
+        "box_size_px": float("nan") if points.box_size_px is None else float(points.box_size_px),
+        "uncorrected_dbh_cm": dbh_cm,
+    }
+    dbh_corr, s_corr = corrector.correct(dbh_cm, features)
+    var["correction"] = float(s_corr) ** 2
+
+    random_d = var["lidar"] + var["fit"] + var["segmentation"]
+    sys_d = var["shape"] + var["extrinsic"] + var["pose"] + var["correction"]
+    cov_random = cov["lidar"] + cov["fit"] + cov["segmentation"] + pose_rand
+    cov_sys = cov["shape"] + cov["extrinsic"] + pose_sys
+    return StemObservation(
+        t_ns=int(points.t_ns),
+        east_m=float(centre[0]),
+        north_m=float(centre[1]),
+        cov_en_random=cov_random,
+        cov_en_systematic=cov_sys,
+        dbh_cm=float(dbh_corr),
+        sigma_dbh_random_cm=float(np.sqrt(random_d)),
+        sigma_dbh_systematic_cm=float(np.sqrt(sys_d)),
+        ground_z=ground_z,
+        n_points=len(xyz),
+        arc_deg=arc,
+        range_m=range_m,
+        based_on="+".join(rec.used),
+        budget={s: float(np.sqrt(var[s])) for s in unc.STAGES},
+        position_budget={s: float(np.sqrt(max(np.trace(cov[s]), 0.0) / 2)) for s in unc.STAGES},
+        features=features,
+        source=points.source,
+    )

@@ -1,0 +1,133 @@
+"""Circle fits of edge.measure.circle: algebraic and geometric fits recover synthetic arcs, the
+robust loss ignores mixed pixels, the Jacobian covariance matches a Monte Carlo spread."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from edge.measure.circle import (
+    algebraic_fit,
+    fit_geometric,
+    fit_pratt,
+    fit_robust,
+    fit_taubin,
+    radial_point_sigmas,
+)
+from edge.measure.errors import MeasureError
+
+
+def arc(cx, cy, r, start, span, n=60):
+    t = np.linspace(start, start + span, n)
+    return np.column_stack([cx + r * np.cos(t), cy + r * np.sin(t)])
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    cx=st.floats(-100, 100),
+    cy=st.floats(-100, 100),
+    r=st.floats(0.03, 0.8),
+    start=st.floats(0, 2 * np.pi),
+    span_deg=st.floats(60, 360),
+    method=st.sampled_from(["kasa", "pratt", "taubin"]),
+)
+def test_algebraic_fits_recover_exact_arcs(cx, cy, r, start, span_deg, method):
+    xy = arc(cx, cy, r, start, np.radians(span_deg))
+    fx, fy, fr = algebraic_fit(xy, method)
+    assert abs(fr - r) < 1e-5 * max(1.0, abs(cx) + abs(cy))
+    assert np.hypot(fx - cx, fy - cy) < 1e-5 * max(1.0, abs(cx) + abs(cy))
+
+
+def test_algebraic_fits_reject_collinear_points():
+    xy = np.column_stack([np.linspace(0, 1, 20), np.linspace(0, 2, 20)])
+    for fit in (fit_pratt, fit_taubin):
+        with pytest.raises(MeasureError):
+            fit(xy)
+    for method in ("kasa", "pratt", "taubin"):
+        with pytest.raises(MeasureError):
+            algebraic_fit(xy, method)
+    with pytest.raises(MeasureError):
+        algebraic_fit(xy[:2])
+    with pytest.raises(MeasureError):
+        algebraic_fit(arc(0, 0, 1, 0, 2), "nonsense")
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    r=st.floats(0.05, 0.4),
+    span_deg=st.floats(90, 300),
+)
+def test_geometric_fit_recovers_noisy_arcs_within_its_covariance(seed, r, span_deg):
+    rng = np.random.default_rng(seed)
+    sigma = 0.005
+    xy = arc(3.0, -2.0, r, rng.uniform(0, 6.3), np.radians(span_deg), n=80)
+    normal = (xy - [3.0, -2.0]) / r
+    xy = xy + rng.normal(0, sigma, len(xy))[:, None] * normal
+    fit = fit_geometric(xy, np.zeros(len(xy)), 0.0, fit_taubin(xy), np.full(len(xy), sigma))
+    sd = np.sqrt(np.diag(fit.cov))
+    assert abs(fit.radius - r) < 5 * sd[2] + 1e-4
+    assert abs(fit.centre[0] - 3.0) < 5 * sd[0] + 1e-4
+    assert abs(fit.centre[1] + 2.0) < 5 * sd[1] + 1e-4
+
+
+def test_robust_fit_ignores_mixed_pixels_a_plain_fit_does_not():
+    sensor = np.array([-5.0, 0.0])
+    r = 0.2
+    err_robust, err_plain, bad_kept = [], [], []
+    for seed in range(7):
+        rng = np.random.default_rng(seed)
+        xy = arc(0, 0, r, np.radians(95), np.radians(170), n=80)
+        xy += rng.normal(0, 0.01, xy.shape)
+        # mixed pixels (11 %): edge returns and a few others 0.1..1 m further along their rays
+        bad = np.r_[0:3, 77:80, 20, 40, 60]
+        rays = (xy[bad] - sensor) / np.linalg.norm(xy[bad] - sensor, axis=1)[:, None]
+        xy[bad] += rays * rng.uniform(0.1, 1.0, len(bad))[:, None]
+        z = np.zeros(len(xy))
+        fit, inliers = fit_robust(xy, z, 0.0, np.tile(sensor, (len(xy), 1)),
+                                  range_sigma_m=0.01, angle_sigma_rad=0.002)
+        plain = fit_geometric(xy, z, 0.0, fit_taubin(xy), np.full(len(xy), 0.01), loss="linear")
+        err_robust.append(abs(fit.radius - r) + np.linalg.norm(fit.centre))
+        err_plain.append(abs(plain.radius - r) + np.linalg.norm(plain.centre))
+        bad_kept.append(inliers[bad].sum())
+    assert np.median(err_robust) < 0.015
+    assert np.median(err_plain) > 0.1
+    assert np.median(bad_kept) <= 1
+
+
+def test_jacobian_covariance_matches_monte_carlo_spread():
+    rng = np.random.default_rng(11)
+    r, sigma = 0.15, 0.01
+    clean = arc(1.0, 2.0, r, np.radians(120), np.radians(140), n=50)
+    normal = (clean - [1.0, 2.0]) / r
+    z = np.repeat([-0.1, 0.0, 0.1], [17, 17, 16])
+    sig = np.full(len(clean), sigma)
+    errors, covs = [], []
+    for _ in range(400):
+        # the lean is a random quantity with the fit's prior (sigma 0.1), drawn per stem
+        lean = rng.normal(0, 0.1, 2)
+        xy = clean + np.outer(z, lean) + rng.normal(0, sigma, len(clean))[:, None] * normal
+        fit = fit_geometric(xy, z, 0.0, fit_taubin(xy), sig, loss="linear")
+        errors.append(fit.params - [1.0, 2.0, r, *lean])
+        covs.append(fit.cov_nominal)
+    mc_sd = np.sqrt(np.mean(np.square(errors), axis=0))[:3]
+    lin_sd = np.sqrt(np.mean([np.diag(c) for c in covs], axis=0))[:3]
+    assert np.all(np.abs(lin_sd / mc_sd - 1) < 0.15), (lin_sd, mc_sd)
+
+
+def test_point_sigmas_follow_the_ray_geometry():
+    sensor = np.array([[-5.0, 0.0]] * 2)
+    centre = np.array([0.0, 0.0])
+    xy = np.array([[-0.2, 0.0], [0.0, 0.2]])  # the front (ray along the normal), the side
+    s = radial_point_sigmas(xy, sensor, centre, range_sigma_m=0.03, angle_sigma_rad=0.001)
+    assert s[0] == pytest.approx(0.03, rel=0.01)
+    assert s[1] < 0.01  # at the silhouette only the angle noise moves a point radially
+
+
+def test_bad_arrays_raise_typed_errors():
+    with pytest.raises(MeasureError):
+        fit_taubin(np.array([[0.0, np.nan], [1, 1], [2, 0]]))
+    with pytest.raises(MeasureError):
+        fit_taubin(np.zeros((5, 3)))

@@ -1,0 +1,135 @@
+"""measure_stem end to end on ray-cast synthetic stems (tests/measure_synth.py): the observation's
+fields, its budget adding up, the linear propagation checked by Monte Carlo, bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from edge.measure import uncertainty as unc
+from edge.measure.errors import MeasureError
+from edge.measure.stem import MeasureConfig, measure_stem
+from edge.measure.types import StemObservation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from measure_synth import Defects, synth_stem
+
+CLEAN = Defects(clutter_prob=0.0, ground_known_prob=1.0)
+
+
+def observe(seed: int, kind: str = "circle", defects: Defects = CLEAN, **kw):
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        points, truth = synth_stem(rng, kind, defects, **kw)
+        obs = measure_stem(points)
+        if isinstance(obs, StemObservation):
+            return points, truth, obs
+    raise AssertionError("no observation in 50 tries")
+
+
+def test_observation_fields_and_budget_add_up():
+    points, truth, obs = observe(4)
+    assert set(obs.budget) == set(unc.STAGES) == set(obs.position_budget)
+    total = np.sqrt(sum(v**2 for v in obs.budget.values()))
+    assert total == pytest.approx(obs.sigma_dbh_cm, rel=1e-9)
+    assert obs.sigma_dbh_cm == pytest.approx(
+        np.hypot(obs.sigma_dbh_random_cm, obs.sigma_dbh_systematic_cm))
+    pos_total = np.sqrt(sum(v**2 for v in obs.position_budget.values()))
+    assert pos_total == pytest.approx(np.sqrt(np.trace(obs.cov_en) / 2), rel=1e-9)
+    for cov in (obs.cov_en_random, obs.cov_en_systematic):
+        assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) >= -1e-15)
+    assert obs.budget["correction"] == 0.0 and obs.budget["segmentation"] == 0.0
+    assert obs.position_budget["pose"] > 0.09  # the 0.10 m RTK-float bias is in it
+    assert np.all(np.isfinite(np.linalg.eigvalsh(obs.cov_en_systematic)))
+    assert set(obs.based_on.split("+")) <= {"circle", "extreme", "slices"}
+    assert all(isinstance(v, float) for v in obs.features.values())
+    assert obs.t_ns == points.t_ns and obs.source == "lidar"
+    assert abs(obs.dbh_cm - truth.dbh_cm) < 4 * obs.sigma_dbh_cm
+    assert 0 < obs.arc_deg <= 360 and obs.n_points == len(points.xyz)
+
+
+def test_nan_rows_cost_only_themselves():
+    points, _, obs = observe(6)
+    xyz = points.xyz.copy()
+    xyz[::17] = np.nan
+    bad = dataclasses.replace(points, xyz=np.vstack([points.xyz, xyz[::17]]),
+                              sensor_xyz=np.vstack([points.sensor_xyz, points.sensor_xyz[::17]]))
+    again = measure_stem(bad)
+    assert isinstance(again, StemObservation)
+    assert again.dbh_cm == pytest.approx(obs.dbh_cm)
+    assert again.east_m == pytest.approx(obs.east_m)
+
+
+def test_malformed_arrays_raise_a_typed_error():
+    points, _, _ = observe(6)
+    with pytest.raises(MeasureError):
+        measure_stem(dataclasses.replace(points, xyz=points.xyz[:, :2]))
+    with pytest.raises(MeasureError):
+        measure_stem(dataclasses.replace(points, sensor_xyz=points.sensor_xyz[:3]))
+
+
+def test_segmentation_and_correction_enter_the_budget():
+    points, _, obs = observe(8)
+    seg = measure_stem(dataclasses.replace(points, seg_uncertainty=0.2, source="camera"))
+    assert seg.budget["segmentation"] == pytest.approx(0.5 * 0.2 * seg.dbh_cm)
+    assert seg.sigma_dbh_random_cm > obs.sigma_dbh_random_cm
+    assert seg.source == "camera"
+
+    class PlusOne:
+        def correct(self, dbh_cm, features):
+            assert "arc_deg" in features and "range_m" in features
+            return dbh_cm + 1.0, 0.5
+
+    corr = measure_stem(points, MeasureConfig(), corrector=PlusOne())
+    assert corr.dbh_cm == pytest.approx(obs.dbh_cm + 1.0)
+    assert corr.budget["correction"] == pytest.approx(0.5)
+    assert corr.features["uncorrected_dbh_cm"] == pytest.approx(obs.dbh_cm)
+
+
+def test_paper_rule_is_an_option():
+    points, _, _ = observe(10)
+    obs = measure_stem(points, MeasureConfig(reconcile_rule="paper"))
+    assert isinstance(obs, StemObservation)
+
+
+def test_linear_propagation_matches_monte_carlo_spread_of_the_noise_part():
+    """Same stem, same view; only the LiDAR noise, azimuth phase and mixed pixels vary: the
+    spread of the DBH and of the position must match the propagated random part."""
+    noise_only = Defects(clutter_prob=0.0, ground_known_prob=1.0, pose_bias_sigma_m=0.0,
+                         pose_noise_sigma_m=0.0, heading_sigma_rad=0.0,
+                         extrinsic_xyz_m=(0, 0, 0), extrinsic_rpy_rad=(0, 0, 0))
+    for geometry_seed, range_m in ((1, 3.0), (2, 7.0)):
+        dbh, pos, sig_d, cov_p = [], [], [], []
+        rng = np.random.default_rng(100 + geometry_seed)
+        for _ in range(60):
+            points, _ = synth_stem(rng, "circle", noise_only,
+                                       geometry_rng=np.random.default_rng(geometry_seed),
+                                       range_m=range_m)
+            obs = measure_stem(points)
+            if not isinstance(obs, StemObservation):
+                continue
+            dbh.append(obs.dbh_cm)
+            pos.append([obs.east_m, obs.north_m])
+            sig_d.append(obs.sigma_dbh_random_cm)
+            cov_p.append(obs.cov_en_random)
+        assert len(dbh) > 40
+        mc = np.std(dbh)
+        lin = np.sqrt(np.mean(np.square(sig_d)))
+        # the propagated noise part may be conservative (it books the fit's errors-in-variables
+        # bias as uncertainty) but never optimistic beyond sampling error
+        assert 0.8 < lin / mc < 2.0, (lin, mc)
+        mc_p = np.sqrt(np.trace(np.cov(np.array(pos).T)) / 2)
+        lin_p = np.sqrt(np.mean([np.trace(c) / 2 for c in cov_p]))
+        assert 0.8 < lin_p / mc_p < 2.0, (lin_p, mc_p)
+
+
+def test_shape_tables_are_what_the_geometry_gives():
+    cc, cx, xx = unc.shape_moment_tables(arcs_deg=np.array([120.0, 180.0]), n_dirs=12)
+    rows = [2, 4]
+    assert np.allclose(cc, unc.SHAPE_CC[rows], rtol=0.1, atol=0.02)
+    assert np.allclose(cx, unc.SHAPE_CX[rows], rtol=0.1, atol=0.02)
+    assert np.allclose(xx, np.tile(unc.SHAPE_XX, (2, 1)), rtol=0.1, atol=0.02)
