@@ -15,7 +15,16 @@ from edge import __version__
 from edge.errors import EdgeError, InputError
 
 #: subcommand modules under edge.cli, each with register(subparsers)
-COMMANDS = ("demo", "info", "importer", "export", "replay", "evaluate", "bench")
+COMMANDS = (
+    "demo",
+    "simulate",
+    "info",
+    "importer",
+    "export",
+    "replay",
+    "evaluate",
+    "bench",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
