@@ -37,6 +37,8 @@ class StemPoints:
     detection_score: float  # detector score, 1.0 for LiDAR-only
     box_size_px: float | None  # detector box height in px, None for LiDAR-only
     source: str  # "camera" | "lidar"
+    sweep: np.ndarray | None = None  # (N,) int: which LiDAR sweep (rotation) of the window each
+    #   point came from; rings and silhouettes are per sweep, since the sensor moves between them
 
 
 @dataclass(frozen=True)

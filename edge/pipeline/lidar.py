@@ -49,10 +49,12 @@ class Scan:
 
 @dataclass(frozen=True)
 class Window:
-    """Consecutive scans merged: what the stem finder and measurement see."""
+    """Consecutive scans merged: what the stem finder and measurement see. ``sweep`` (N,) is
+    the index of the scan within the window each point came from."""
 
     xyz: np.ndarray
     sensor_xyz: np.ndarray
+    sweep: np.ndarray
     t_first_ns: int
     t_last_ns: int
 
@@ -138,6 +140,7 @@ class LidarIntake:
         return Window(
             np.concatenate([s.xyz for s in scans]),
             np.concatenate([s.sensor_xyz for s in scans]),
+            np.concatenate([np.full(len(s.xyz), k, np.int32) for k, s in enumerate(scans)]),
             scans[0].t_first_ns,
             scans[-1].t_last_ns,
         )

@@ -119,6 +119,7 @@ class Pipeline:
                 detection_score=1.0,
                 box_size_px=None,
                 source="lidar",
+                sweep=window.sweep[cand.index],
             )
             result = measure_stem(points, self.config.measure)
             if isinstance(result, Rejection):
