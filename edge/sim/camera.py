@@ -56,6 +56,7 @@ _BARK_TILE_M = (2.0, 0.5)  # the tile's size on the stem (height, arc length) at
 _GROUND_TILE = 2048       # ground texture tile side (px)
 _GROUND_TILE_M = 12.0     # its side on the ground (m)
 _SPECIES = ("beech", "pine", "spruce", "birch")
+_GEOMETRY_STEP = 8        # sky, wall and terrain hits are cast every 8th pixel (smooth)
 _STEM_ITERATIONS = 2      # fixed-point steps on the outline radius after the bounding cylinder
 
 
@@ -101,8 +102,10 @@ class RenderStyle:
         ground = rng.dirichlet((2.5, 1.2, 0.6))
         sun_el = float(rng.uniform(12.0, 65.0))
         overcast = float(rng.uniform(0.0, 1.0))
-        wb = rng.normal(1.0, 0.06, 3).clip(0.85, 1.15)
-        haze_rgb = np.clip(rng.normal((0.52, 0.57, 0.6), 0.06), 0.3, 0.85)
+        wb = rng.normal(1.0, 0.04, 3).clip(0.9, 1.1)
+        grey = float(rng.uniform(0.42, 0.68))         # blue-grey to green-grey air light
+        haze_rgb = grey * np.array([rng.uniform(0.9, 1.0), rng.uniform(0.97, 1.06),
+                                    rng.uniform(1.0, 1.1)])
         return cls(
             species_mix=tuple(float(x) for x in mix),
             bark_hue_shift_deg=float(rng.uniform(-8.0, 8.0)),
@@ -446,13 +449,13 @@ def _wall_profile(rng: np.random.Generator, st: RenderStyle) -> dict[str, np.nda
     n_trees = int(900 * (0.6 + 0.8 * st.clutter))
     centres = rng.uniform(0, nw, n_trees)
     widths = rng.uniform(1.0, 4.0, n_trees)
-    heights = rng.uniform(9.0, 20.0, n_trees)
+    heights = rng.uniform(8.0, 16.0, n_trees)
     for c, wd, ht in zip(centres, widths, heights, strict=True):
         idx = np.arange(int(c - 60), int(c + 60)) % nw
         d = np.abs(xs[idx] - c)
         d = np.minimum(d, nw - d)
         trunks[idx] = np.maximum(trunks[idx], np.clip(1.5 - d / wd * 1.5, 0.0, 1.0))
-        top[idx] = np.maximum(top[idx], ht - d * 0.35)                 # conical tops
+        top[idx] = np.maximum(top[idx], ht - d * 0.5)                  # conical tops
     base = (top * 0.35 + 1.5 * _fft_noise(rng, (1, nw), 1.0, 20.0)[0]).astype(np.float32)
     return {"wall_trunks": trunks, "wall_top": top, "wall_base": base,
             "wall_noise": _fbm(rng, (256, 256), 2.0, octaves=3)}
@@ -544,7 +547,7 @@ def _ray_grids(calib: CameraCalibration) -> tuple[Any, ...]:
     (T, 3) tile axes, (T,) tile half-angles, grid shape) for conservative screen boxes."""
     rays = _grid_rays(calib, 1)
     half = _grid_rays(calib, 2)
-    quarter = _grid_rays(calib, 4)
+    quarter = _grid_rays(calib, _GEOMETRY_STEP)
     r = np.hypot(rays[..., 0] / rays[..., 2], rays[..., 1] / rays[..., 2])
     r_valid = float(r.max()) * 1.02
     fov_max = float(np.arccos(np.clip(rays[..., 2].min(), -1.0, 1.0))) + 1e-3
@@ -914,47 +917,75 @@ class CameraRenderer:
 
     # ---------------------------------------------------------------- background
     def _background(self, rot: np.ndarray, o: np.ndarray) -> _Buffer:
-        """Sky, distant wall and ground at half resolution; geometry and lighting at quarter
-        resolution (smooth), ground texture at half resolution."""
+        """Sky, distant wall and ground at half resolution. Terrain hits, lighting, wall and sky
+        colours are cast on a coarse grid (every ``_GEOMETRY_STEP`` px: all smooth) and
+        upsampled with normalised weights, so ground, wall and sky never blend; the wall's
+        silhouette and the ground texture are then decided per half-resolution pixel."""
         hq, wq = self._rays_quarter.shape[:2]
         hh, wh = self._rays_half.shape[:2]
         dq = _xf(self._rays_quarter.reshape(-1, 3), rot)
         n = dq.shape[0]
         t_g, ok_g = self._ground_hit(dq, o)
-        t_w, wall_col, wi = self._wall(dq, o, t_g, ok_g)
+        t_w, wall_col, wi, hz, wall_ok = self._wall(dq, o, t_g, ok_g)
         use_w = np.zeros(n, bool)
-        use_w[wi] = True
+        use_w[wi[wall_ok]] = True
         use_g = ok_g & ~use_w
-        # normalised interpolation: ground and non-ground samples never mix when upsampled
-        stack = np.zeros((n, 7), np.float32)
-        stack[wi, :3] = wall_col
-        si = np.flatnonzero(~use_w & ~use_g)
-        stack[si, :3] = self._sky(dq[si])
-        stack[:, 3] = 1.0
+        cand = np.zeros(n, np.float32)
+        cand[wi] = 1.0
+        cand *= ~use_g
+        q = (~use_g).astype(np.float32)
+        stack = np.zeros((n, 14), np.float32)
+        stack[:, 0:3] = self._sky(dq) * q[:, None]
+        stack[:, 3] = q
+        stack[wi, 4:7] = wall_col
+        stack[wi, 9] = hz
+        nw = self._wall_trunks.size
+        ia = ((np.arctan2(dq[wi, 1], dq[wi, 0]) / (2 * math.pi) + 0.5) * nw).astype(np.int64)
+        stack[wi, 13] = self._wall_top[ia % nw]
+        stack[:, 4:7] *= cand[:, None]
+        stack[:, 9] *= cand
+        stack[:, 13] *= cand
+        stack[:, 7] = cand
+        stack[:, 8] = t_w * q
         gi = np.flatnonzero(use_g)
         if gi.size:
             p = o.astype(np.float32) + t_g[gi, None] * dq[gi]
-            stack[gi, :4] = 0.0
-            stack[gi, 4] = t_g[gi]
-            stack[gi, 5] = 1.0
-            stack[gi, 6] = self._ground_light(p, dq[gi], t_g[gi])
-        depth_q = np.full(n, 1e4, np.float32)
-        depth_q[wi] = t_w[wi]
-        up = cv2.resize(stack.reshape(hq, wq, 7), (wh, hh),
-                        interpolation=cv2.INTER_LINEAR).reshape(-1, 7)
-        colour = np.ascontiguousarray(up[:, :3] / np.maximum(up[:, 3:4], 1e-6)).reshape(hh, wh, 3)
-        depth = cv2.resize(depth_q.reshape(hq, wq), (wh, hh), interpolation=cv2.INTER_NEAREST)
-        idx = np.flatnonzero(up[:, 5] > 0.5)
-        if idx.size:
-            wg = up[idx, 5]
-            tg = up[idx, 4] / wg
-            light = up[idx, 6] / wg
-            dh = _xf(self._rays_half.reshape(-1, 3)[idx], rot)
-            p = o.astype(np.float32) + tg[:, None] * dh
-            c = self._ground_albedo(p, tg, dh) * light[:, None]
-            colour.reshape(-1, 3)[idx] = self._haze(c, tg, 0.0)
-            depth.reshape(-1)[idx] = tg
+            stack[gi, 10] = t_g[gi]
+            stack[gi, 11] = 1.0
+            stack[gi, 12] = self._ground_light(p, dq[gi], t_g[gi])
+        up = cv2.resize(stack.reshape(hq, wq, 14), (wh, hh),
+                        interpolation=cv2.INTER_LINEAR).reshape(-1, 14)
+        colour = np.empty((hh * wh, 3), np.float32)
+        depth = np.full(hh * wh, 1e4, np.float32)
+        k = np.flatnonzero(up[:, 11] <= 0.5)                         # sky or wall
+        colour[k] = up[k, 0:3] / np.maximum(up[k, 3:4], 1e-6)
+        kw = k[up[k, 7] > 0.05]                                      # wall candidates
+        cw = up[kw, 7]
+        wall = up[kw, 9] < up[kw, 13]                                # hz < treeline (x cw)
+        kw, cw = kw[wall], cw[wall]
+        colour[kw] = up[kw, 4:7] / cw[:, None]
+        depth[kw] = up[kw, 8] / np.maximum(up[kw, 3], 1e-6)
+        colour = colour.reshape(hh, wh, 3)
+        depth = depth.reshape(hh, wh)
+        self._ground_half(up, rot, o, colour, depth)
         return _Buffer(colour, depth)
+
+    def _ground_half(self, up: np.ndarray, rot: np.ndarray, o: np.ndarray, colour: np.ndarray,
+                     depth: np.ndarray) -> None:
+        """Textured ground into the half-resolution colour and depth (in place), from the
+        upsampled quarter-resolution range and light (normalised by the ground weight)."""
+        idx = np.flatnonzero(up[:, 11] > 0.5)
+        if idx.size == 0:
+            return
+        wg = up[idx, 11]
+        tg = up[idx, 10] / wg
+        light = up[idx, 12] / wg
+        dh = _xf(self._rays_half.reshape(-1, 3)[idx], rot)
+        p = o.astype(np.float32) + tg[:, None] * dh
+        c = self._ground_albedo(p, tg, dh)
+        c *= light[:, None]
+        colour.reshape(-1, 3)[idx] = self._haze(c, tg, 0.0)
+        depth.reshape(-1)[idx] = tg
 
     def _sky(self, d: np.ndarray) -> np.ndarray:
         st = self.style
@@ -994,7 +1025,7 @@ class CameraRenderer:
         dd = d[idx]
         t = t0[idx].astype(np.float32)
         g = np.zeros_like(t)
-        for _ in range(6):
+        for _ in range(4):
             hz, ge, gn = self._terrain(o[0] + t * dd[:, 0], o[1] + t * dd[:, 1])
             g = o[2] + t * dd[:, 2] - hz
             gp = dd[:, 2] - (ge * dd[:, 0] + gn * dd[:, 1])
@@ -1024,7 +1055,7 @@ class CameraRenderer:
                       hit: np.ndarray) -> None:
         """First crossing of the terrain along rays ``idx`` (in place into t_out and hit)."""
         dd = d[idx]
-        steps = np.geomspace(0.3, 400.0, 32).astype(np.float32)
+        steps = np.geomspace(0.3, 400.0, 20).astype(np.float32)
         prev_t = np.zeros(idx.size, np.float32)
         hz0 = self._terrain(np.array([o[0]]), np.array([o[1]]))[0][0]
         prev_g = np.full(idx.size, o[2] - hz0, np.float32)
@@ -1053,7 +1084,7 @@ class CameraRenderer:
         if k.size == 0:
             return
         a, b = lo[k], hi[k]
-        for _ in range(12):
+        for _ in range(9):
             m = 0.5 * (a + b)
             g = o[2] + m * dd[k, 2] - self._terrain(o[0] + m * dd[k, 0], o[1] + m * dd[k, 1])[0]
             a = np.where(g > 0, m, a)
@@ -1114,10 +1145,11 @@ class CameraRenderer:
             amb = st.ambient * (0.5 + 0.5 * facing)
         return (amb + st.sun_strength * lam * lit).astype(np.float32)
 
-    def _wall(self, d: np.ndarray, o: np.ndarray, t_ground: np.ndarray,
-              ground_hit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _wall(self, d: np.ndarray, o: np.ndarray, t_ground: np.ndarray, ground_hit: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The distant forest just outside the scene bounds, for rays (N, 3) whose ground hit
-        (if any) lies beyond it: distance (N,) m, colour (M, 3) and the indices (M,) it covers."""
+        (if any) lies beyond it: distance (N,) m; for the M candidate rays their indices,
+        colour (M, 3), height above the wall's foot hz (M,) m and whether the wall is hit."""
         st = self.style
         e0, e1, n0, n1 = self.scene.bounds
         dh = np.hypot(d[:, 0], d[:, 1]) + 1e-9
@@ -1138,7 +1170,6 @@ class CameraRenderer:
         nz = self._wall_noise[(np.clip(hz, 0, 30) * 6).astype(np.int64) % 256, ia % 256]
         in_canopy = hz > self._wall_base[ia] + 0.8 * nz
         ok = (hz < self._wall_top[ia]) & ((hz > -1.0) | ~ground_hit[idx])
-        idx, ia, hz, nz, in_canopy = idx[ok], ia[ok], hz[ok], nz[ok], in_canopy[ok]
         trunk = self._wall_trunks[ia][:, None]
         nzc = nz[:, None]
         dark = _rgb(0.17, 0.18, 0.14) * (1.0 + 0.15 * nzc)
@@ -1149,7 +1180,7 @@ class CameraRenderer:
         floor = np.clip(1.0 - hz / 2.5, 0.0, 1.0)[:, None]
         col = col * (1.0 - floor) + floor * self._floor_far * (1.0 + 0.1 * nzc)
         col = self._haze(col.astype(np.float32), t_w[idx], hz)
-        return t_w, col.astype(np.float32), idx
+        return t_w, col.astype(np.float32), idx, hz, ok
 
     # ---------------------------------------------------------------- stems
     def _draw_stems(self, fb: _Buffer, rot: np.ndarray, o: np.ndarray,
@@ -1330,7 +1361,7 @@ class CameraRenderer:
             self._shaded_cache[key] = shaded
         hh, wh = fb.depth.shape
         fog = np.exp(-st.haze * dist[idx])
-        zc = self._fol_c[idx, 2] - self._z_ref
+        air = self._haze_colour(self._fol_c[idx, 2] - self._z_ref) * (1.0 - fog[:, None])
         for j in np.argsort(-dist[idx]):                               # far to near
             if not ok[j] or ru[j] < 0.5 or rvp[j] < 0.5:
                 continue
@@ -1350,7 +1381,7 @@ class CameraRenderer:
             if not win.any():
                 continue
             col = spr[..., :3][win] * (self._fol_col[i] * fog[j])
-            col += self._haze_colour(zc[j]) * (1.0 - fog[j])
+            col += air[j]
             fb.colour[cy0:cy1, cx0:cx1][win] = col
             dsub[win] = t[win]
 
@@ -1488,6 +1519,8 @@ def _xf(a: np.ndarray, m: np.ndarray) -> np.ndarray:
 def _sample(src: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np.ndarray:
     """Bilinear samples of an image at float pixel coordinates (N,) -> (N, C) (cv2.remap)."""
     n = x.size
+    if n == 0:
+        return np.zeros((0, src.shape[2] if src.ndim == 3 else 1), src.dtype)
     cols = 1024
     rows = -(-n // cols)
     mx = np.zeros(rows * cols, np.float32)
@@ -1497,3 +1530,42 @@ def _sample(src: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) -> np.nd
     out = cv2.remap(src, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
                     borderMode=border)
     return out.reshape(rows * cols, -1)[:n]
+
+
+def benchmark(n_frames: int = 20, *, seed: int = 0) -> dict[str, float]:
+    """Median CPU milliseconds per 1280x800 frame (render stages and JPEG encoding) along a
+    drive down lane 0 of ``make_scene(seed)`` with a random style. Prints nothing; see main."""
+    from edge.sim.scene import make_scene
+
+    scene = make_scene(seed)
+    calib = CameraCalibration(1280, 800, 800.0, 800.0, 640.0, 400.0, (-0.05, 0.01, 0.0, 0.0, 0.0))
+    t0 = time.process_time()
+    renderer = CameraRenderer(scene, calib, style=RenderStyle.random(np.random.default_rng(seed)),
+                              seed=seed)
+    init_ms = (time.process_time() - t0) * 1e3
+    e0, e1, _, _ = scene.bounds
+    lane = float(scene.lanes_north_m[0])
+    R = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])   # looking east
+    stages: dict[str, list[float]] = {}
+    for i in range(n_frames):
+        e = e0 + 2.0 + (e1 - e0 - 4.0) * i / max(n_frames - 1, 1)
+        z = float(np.asarray(scene.terrain.height(np.array([e]), np.array([lane]))).reshape(-1)[0])
+        t = time.process_time()
+        frame = renderer.render(R, np.array([e, lane, z + 0.9]), i)
+        render_ms = (time.process_time() - t) * 1e3
+        t = time.process_time()
+        encode_jpeg(frame.rgb)
+        stages.setdefault("jpeg", []).append((time.process_time() - t) * 1e3)
+        stages.setdefault("render", []).append(render_ms)
+        for k, v in renderer.last_timings_ms.items():
+            stages.setdefault(k, []).append(v)
+    out = {f"{k}_ms": float(np.median(v)) for k, v in stages.items()}
+    out["frame_total_ms"] = out["render_ms"] + out["jpeg_ms"]
+    out["init_ms"] = init_ms
+    return out
+
+
+if __name__ == "__main__":
+    cv2.setNumThreads(1)
+    for name, value in benchmark().items():
+        print(f"{name:>22s} {value:8.1f}")
