@@ -56,3 +56,15 @@ def test_expect_passes_the_same_inventory_and_fails_a_regression(recording, tmp_
 def test_camera_on_is_a_clear_error_until_the_camera_path_exists(recording, tmp_path, capsys):
     assert main(["replay", str(recording), "--out", str(tmp_path), "--camera", "on"]) == 2
     assert "--camera off" in capsys.readouterr().err
+
+
+def test_report_draws_a_png_with_truth(recording, tmp_path) -> None:
+    from PIL import Image
+
+    out = tmp_path / "run"
+    assert main(["replay", str(recording), "--out", str(out)]) == 0
+    truth = recording.parent / "truth.csv"
+    assert main(["report", str(out), "--truth", str(truth)]) == 0
+    with Image.open(out / "report.png") as png:
+        assert png.format == "PNG" and png.width > 1000
+    assert main(["report", str(tmp_path / "nowhere")]) == 2

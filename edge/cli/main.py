@@ -23,6 +23,7 @@ COMMANDS = (
     "export",
     "replay",
     "evaluate",
+    "report",
     "bench",
 )
 

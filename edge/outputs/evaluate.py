@@ -144,7 +144,7 @@ class Evaluation:
         return out
 
 
-def _common_plane(
+def common_plane(
     inv: Sequence[InventoryRow], truth: Sequence[TruthRow]
 ) -> tuple[np.ndarray, np.ndarray]:
     """(n, 2) east/north (m) of the inventory and of the truth on the tangent plane at the first
@@ -179,7 +179,7 @@ def evaluate(
     """Recall, precision, DBH and position errors, coverage and duplicates (module docstring)."""
     inv = sorted(inventory, key=lambda r: r.tree_id)
     truth = list(truth)
-    p_inv, p_truth = _common_plane(inv, truth)
+    p_inv, p_truth = common_plane(inv, truth)
     path_dist = np.array([t.min_path_dist_m for t in truth])
     limit = math.inf if range_m is None else range_m
     pairs = match_points(p_inv, p_truth, gate_m)
