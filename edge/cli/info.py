@@ -6,7 +6,7 @@ import argparse
 import json
 from datetime import UTC, datetime
 
-from edge.recording.inventory import RecordingInfo, inspect
+from edge.recording.summary import RecordingInfo, inspect
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
