@@ -8,6 +8,7 @@ Frame: site ENU metres.
 
 from __future__ import annotations
 
+import statistics
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,11 +23,20 @@ class GroundConfig:
     search_cells: int = 2  # how far a query looks for a cell with data
 
 
+_OFFSET = 1 << 31
+
+
+def _keys(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """One int64 key per (i, j) cell, for fast 1-D grouping."""
+    return (i + _OFFSET) * (1 << 32) + (j + _OFFSET)
+
+
 @dataclass
 class GroundMap:
     config: GroundConfig = field(default_factory=GroundConfig)
     _samples: dict[tuple[int, int], list[float]] = field(default_factory=dict)
     _height: dict[tuple[int, int], float] = field(default_factory=dict)
+    _dirty: set[tuple[int, int]] = field(default_factory=set)
 
     def add_scan(self, xyz: np.ndarray) -> None:
         """Add one scan's points (N, 3), site ENU. Only their low quantile per cell is used, so
@@ -35,19 +45,27 @@ class GroundMap:
             return
         c = self.config
         ij = np.floor(xyz[:, :2] / c.cell_m).astype(np.int64)
-        order = np.lexsort((xyz[:, 2], ij[:, 1], ij[:, 0]))
-        ij, z = ij[order], xyz[order, 2]
-        new = np.ones(len(z), bool)
-        new[1:] = np.any(ij[1:] != ij[:-1], axis=1)
-        starts = np.flatnonzero(new)
+        key = _keys(ij[:, 0], ij[:, 1])
+        order = np.lexsort((xyz[:, 2], key))
+        key, z, ij = key[order], xyz[order, 2], ij[order]
+        starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
         counts = np.diff(np.append(starts, len(z)))
         keep = counts >= c.min_points
         picks = starts[keep] + (counts[keep] * c.quantile).astype(np.int64)
-        for (i, j), value in zip(ij[starts[keep]].tolist(), z[picks].tolist(), strict=True):
-            samples = self._samples.setdefault((i, j), [])
+        for cell, value in zip(
+            map(tuple, ij[starts[keep]].tolist()), z[picks].tolist(), strict=True
+        ):
+            samples = self._samples.setdefault(cell, [])
             samples.append(value)
             del samples[: -c.max_samples]
-            self._height[(i, j)] = float(np.median(samples))
+            self._dirty.add(cell)
+
+    def _cell(self, cell: tuple[int, int]) -> float | None:
+        """A cell's ground: the median of its scans' low quantiles (computed when asked)."""
+        if cell in self._dirty:
+            self._dirty.discard(cell)
+            self._height[cell] = statistics.median(self._samples[cell])
+        return self._height.get(cell)
 
     def height(self, east: float, north: float) -> float | None:
         """Ground height (m) at a point: the nearest cells with data, weighted by distance;
@@ -58,7 +76,7 @@ class GroundMap:
             found = []
             for i in range(ci - radius, ci + radius + 1):
                 for j in range(cj - radius, cj + radius + 1):
-                    h = self._height.get((i, j))
+                    h = self._cell((i, j))
                     if h is not None:
                         d = np.hypot((i + 0.5) * c.cell_m - east, (j + 0.5) * c.cell_m - north)
                         found.append((d, h))
@@ -76,19 +94,15 @@ class GroundMap:
         v = np.asarray(north, float) / c.cell_m - 0.5
         i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         fu, fv = u - i0, v - j0
-        corners = np.stack([i0, j0], axis=1)
-        cells, inverse = np.unique(corners, axis=0, return_inverse=True)
-        inverse = inverse.ravel()
+        _, first, inverse = np.unique(_keys(i0, j0), return_index=True, return_inverse=True)
+        cells = list(zip(i0[first].tolist(), j0[first].tolist(), strict=True))
         total = np.zeros(len(u))
         weight = np.zeros(len(u))
-        for di, dj, w in (
-            (0, 0, (1 - fu) * (1 - fv)),
-            (1, 0, fu * (1 - fv)),
-            (0, 1, (1 - fu) * fv),
-            (1, 1, fu * fv),
-        ):
+        corners = ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
+                   (0, 1, (1 - fu) * fv), (1, 1, fu * fv))  # fmt: skip
+        for di, dj, w in corners:
             values = np.array(
-                [self._height.get((i + di, j + dj), np.nan) for i, j in cells.tolist()]
+                [h if (h := self._cell((i + di, j + dj))) is not None else np.nan for i, j in cells]
             )[inverse]
             known = ~np.isnan(values)
             total[known] += w[known] * values[known]
@@ -98,14 +112,18 @@ class GroundMap:
         out[good] = total[good] / weight[good]
         missing = np.flatnonzero(~good)
         if len(missing):  # no neighbouring cell: fall back to the wider search
-            cells_m, inv_m = np.unique(corners[missing], axis=0, return_inverse=True)
+            _, first_m, inv_m = np.unique(
+                _keys(i0[missing], j0[missing]), return_index=True, return_inverse=True
+            )
             wide = np.array(
                 [
                     np.nan
                     if (h := self.height((i + 1) * c.cell_m, (j + 1) * c.cell_m)) is None
                     else h
-                    for i, j in cells_m.tolist()
+                    for i, j in zip(
+                        i0[missing][first_m].tolist(), j0[missing][first_m].tolist(), strict=True
+                    )
                 ]
             )
-            out[missing] = wide[inv_m.ravel()]
+            out[missing] = wide[inv_m]
         return out
