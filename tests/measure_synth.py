@@ -1,12 +1,17 @@
 """A ray-casting generator of single-scan stem candidates for the edge.measure tests.
 
-A VLP-16-like sensor (16 rings 2 deg apart, 0.2 deg azimuth step, beam divergence 3 mrad) passes a
-vertical stem whose section is r(phi) = R (1 + sum_k a_k cos(k (phi - phi_k))); rays are cast
-against the outline (points on the visible side only), the ground and an optional sapling in front
-(undergrowth: occlusion plus clutter points). Defects: range noise, beam-angle noise, edge returns
-widened by the beam and mixed pixels between the stem edge and the background, RTK-float pose bias
-plus noise, heading and extrinsic errors. The true DBH is the tape's: the convex hull's perimeter
-/ pi; the true position is the stem axis. Frames: site ENU m.
+A VLP-16-like sensor (16 rings 2 deg apart, 0.2 deg azimuth step) passes a vertical stem whose
+section is r(phi) = R (1 + sum_k a_k cos(k (phi - phi_k))); rays are cast against the outline
+(points on the visible side only), the ground and an optional sapling in front (undergrowth:
+occlusion plus clutter points). The beam has a footprint (VLP-16 datasheet: 12.7 mm at the exit,
+3.0 mrad divergence; half-width w = (exit + div x range) / 2) and a return fires while the
+footprint clips the stem: a beam whose centre passes within w of the silhouette (on either side)
+sees a stem fraction f = (margin + w) / (2 w), and its echo merges with the background's into the
+energy-weighted mean range when the two lie within the merge window (mixed pixel), else the
+stronger echo wins (a clean stem range out to the full w outside the silhouette). The same
+physics as the project's simulator and a real sensor. Other defects: range noise, beam-angle
+noise, RTK-float pose bias plus noise, heading and extrinsic errors. The true DBH is the tape's:
+the convex hull's perimeter / pi; the true position is the stem axis. Frames: site ENU m.
 """
 
 from __future__ import annotations
@@ -39,8 +44,14 @@ class Defects:
 
     range_sigma_m: float = 0.03
     angle_sigma_rad: float = 0.0015
-    divergence_rad: float = 0.003
+    divergence_rad: float = 0.003  # full angle
+    exit_width_m: float = 0.0127  # beam width at the exit window
     mixed_pixels: bool = True
+    mix_window_m: float = 10.0  # echoes closer than this merge into one
+    # the stand behind a stem edge: the next stem along a horizontal ray lies at an exponential
+    # free path of mean 1 / (density x mean DBH) (a Poisson stand); the ground for down rings
+    stand_density_per_ha: float = 500.0
+    stand_mean_dbh_m: float = 0.30
     clutter_prob: float = 0.3
     pose_bias_sigma_m: float = 0.10
     pose_noise_sigma_m: float = 0.02
@@ -76,6 +87,21 @@ def ray_circle(origin: np.ndarray, dirs: np.ndarray, centre: np.ndarray, r: floa
     return np.where((disc > 0) & (t > 0), t, np.inf)
 
 
+def _margin(origin: np.ndarray, dirs: np.ndarray, centre: np.ndarray, poly_local: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Per unit ray (R, 2): the outline radius minus the ray's closest distance to the centre
+    (m; > 0 inside the silhouette) and the range of that closest approach (m)."""
+    oc = centre - origin
+    t_c = dirs @ oc
+    q = origin + t_c[:, None] * dirs - centre
+    d_min = np.hypot(q[:, 0], q[:, 1])
+    phi_poly = np.arctan2(poly_local[:, 1], poly_local[:, 0])
+    r_poly = np.hypot(poly_local[:, 0], poly_local[:, 1])
+    o = np.argsort(phi_poly)
+    r_at = np.interp(np.arctan2(q[:, 1], q[:, 0]), phi_poly[o], r_poly[o], period=2 * np.pi)
+    return r_at - d_min, t_c
+
+
 def _outline(rng: np.random.Generator, kind: str, radius: float, n: int = 360) -> np.ndarray:
     phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
     amp = np.zeros(4)
@@ -100,8 +126,10 @@ def synth_stem(
     defects: Defects = Defects(),
     geometry_rng: np.random.Generator | None = None,
     range_m: float | None = None,
+    lateral_m: float = 0.0,
 ) -> tuple[StemPoints, SynthStem]:
-    """One candidate of a stem of the given kind seen from one side at 1-10 m (or range_m).
+    """One candidate of a stem of the given kind seen from one side at 1-10 m (or range_m), the
+    sensor moved lateral_m across the view (another sweep of a window from a moving vehicle).
     geometry_rng (default rng) draws the stem and the view; rng the noise and defects."""
     dfx = defects
     geo = rng if geometry_rng is None else geometry_rng
@@ -116,7 +144,7 @@ def synth_stem(
     d = geo.uniform(1.0 + radius, 10.0) if range_m is None else range_m
     psi = geo.uniform(0, 2 * np.pi)
     view = np.array([np.cos(psi), np.sin(psi)])
-    sensor = centre - d * view
+    sensor = centre - d * view + lateral_m * np.array([-view[1], view[0]])
     h_s = geo.uniform(0.9, 2.0)
     sensor_z = ground + h_s
     half = np.arcsin(min(1.0, 1.6 / d))
@@ -125,8 +153,17 @@ def synth_stem(
     az_true = az_grid + rng.normal(0, dfx.angle_sigma_rad, az_grid.size)
     dirs = np.column_stack([np.cos(az_true), np.sin(az_true)])
     t_stem = ray_polygon(sensor, dirs, poly)
-    widen = d * dfx.divergence_rad / 2
-    t_wide = ray_polygon(sensor, dirs, centre + poly_local * (1 + widen / radius))
+    margin, t_close = _margin(sensor, dirs, centre, poly_local)
+    w_fp = 0.5 * (dfx.exit_width_m + dfx.divergence_rad * t_close)
+    straddle = (np.abs(margin) < w_fp) & (t_close > 0)
+    frac = np.clip((margin + w_fp) / (2 * w_fp), 0.0, 1.0)
+    t_edge_stem = np.where(np.isfinite(t_stem), t_stem, t_close)  # the stem part's range
+    # what lies behind a stem edge at breast height: the next stem of the stand (one per edge
+    # side: neighbouring beams see the same one), at an exponential free path; part of the scene
+    # and the view, so drawn by geo
+    free_path = 1.0 / (dfx.stand_density_per_ha * 1e-4 * dfx.stand_mean_dbh_m)
+    back_lr = geo.exponential(free_path, 2)
+    t_back_far = t_edge_stem + np.where(az_grid < psi, back_lr[0], back_lr[1])
     clutter = geo.random() < dfx.clutter_prob and d - radius > 0.6
     if clutter:  # a sapling between sensor and stem
         s_d = geo.uniform(0.3, min(1.5, d - radius - 0.2))
@@ -141,21 +178,29 @@ def synth_stem(
         t_ground = np.where(elev < 0, h_s / max(-tan_e, 1e-9), np.inf)
         # the sapling is 0..2.5 m tall, the stem is tall
         t_sap_e = np.where(sensor_z + t_sap * tan_e < ground + 2.5, t_sap, np.inf)
-        edge = np.isfinite(t_wide) & ~np.isfinite(t_stem)
-        u = rng.random(az_grid.size)
-        t_edge = np.where(edge & (u < 0.45), t_wide, np.inf)
-        t_hit = np.minimum.reduce([t_stem, t_edge, t_sap_e, np.full(az_grid.size, t_ground)])
+        t_g = np.full(az_grid.size, t_ground)
+        # an edge return: the footprint clips the stem (nothing in front of the stem part)
+        edge = straddle & (t_edge_stem < np.minimum(t_sap_e, t_g))
+        t_clip = np.where(edge & ~np.isfinite(t_stem), t_edge_stem, np.inf)
+        t_hit = np.minimum.reduce([t_stem, t_clip, t_sap_e, t_g])
         kind_hit = np.select(
-            [t_hit == t_sap_e, t_hit == t_stem, t_hit == t_edge, t_hit == t_ground],
+            [t_hit == t_sap_e, t_hit == t_stem, t_hit == t_clip, t_hit == t_g],
             [3, 1, 1, 2], 0,
         )
-        t_hit = np.where(np.isfinite(t_hit), t_hit, np.nan)
         if dfx.mixed_pixels:
-            mixed = edge & (u >= 0.45) & (u < 0.8) & (kind_hit != 3)
-            t_mix = np.where(edge, t_wide, 0) + rng.random(az_grid.size) * rng.uniform(
-                1, 10, az_grid.size)
-            t_hit = np.where(mixed, t_mix, t_hit)
-            kind_hit = np.where(mixed, 4, kind_hit)
+            # the surface behind the edge: the ground (down rings) or the background
+            t_b = np.where(t_g > t_edge_stem, np.minimum(t_g, t_back_far), t_back_far)
+            es = frac / np.maximum(t_edge_stem, 1.0) ** 2
+            eb = np.where(np.isfinite(t_b), (1 - frac) / np.maximum(t_b, 1.0) ** 2, 0.0)
+            t_b_safe = np.where(np.isfinite(t_b), t_b, t_edge_stem)
+            close = np.isfinite(t_b) & (t_b - t_edge_stem < dfx.mix_window_m)
+            merged = (es * t_edge_stem + eb * t_b_safe) / np.maximum(es + eb, 1e-12)
+            t_new = np.where(close, merged, np.where(es >= eb, t_edge_stem, t_b))
+            t_hit = np.where(edge, t_new, t_hit)
+            kind_hit = np.where(edge & close, 4, kind_hit)
+        else:
+            t_hit = np.where(edge, t_edge_stem, t_hit)
+        t_hit = np.where(np.isfinite(t_hit), t_hit, np.nan)
         keep = np.isfinite(t_hit) & (kind_hit > 0)
         rho = t_hit[keep] / np.cos(elev) + rng.normal(0, dfx.range_sigma_m, keep.sum())
         th = rho * np.cos(elev)

@@ -133,3 +133,32 @@ def test_shape_tables_are_what_the_geometry_gives():
     assert np.allclose(cc, unc.SHAPE_CC[rows], rtol=0.1, atol=0.02)
     assert np.allclose(cx, unc.SHAPE_CX[rows], rtol=0.1, atol=0.02)
     assert np.allclose(xx, np.tile(unc.SHAPE_XX, (2, 1)), rtol=0.1, atol=0.02)
+
+
+def test_rings_and_silhouettes_are_per_sweep():
+    """A window of five sweeps taken over 0.5 m of drive: with StemPoints.sweep the extreme-points
+    DBH is that of one sweep (within noise); taken as one sweep, each ring is the union of five
+    silhouettes with interleaved azimuths (a fifth of the step), so it looks wider."""
+    quiet = Defects(clutter_prob=0.0, ground_known_prob=1.0, pose_bias_sigma_m=0.0,
+                    pose_noise_sigma_m=0.0, heading_sigma_rad=0.0, extrinsic_xyz_m=(0, 0, 0),
+                    extrinsic_rpy_rad=(0, 0, 0))
+    err_sweep, err_merged = [], []
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        views = [synth_stem(rng, "circle", quiet, geometry_rng=np.random.default_rng(50 + seed),
+                            range_m=6.0, lateral_m=lat) for lat in np.linspace(0, 0.5, 5)]
+        truth = views[0][1]
+        xyz = np.vstack([v[0].xyz for v in views])
+        sensor = np.vstack([v[0].sensor_xyz for v in views])
+        sweep = np.concatenate([np.full(len(v[0].xyz), i) for i, v in enumerate(views)])
+        both = dataclasses.replace(views[0][0], xyz=xyz, sensor_xyz=sensor, sweep=sweep)
+        obs = measure_stem(both)
+        merged = measure_stem(dataclasses.replace(both, sweep=None))
+        if isinstance(obs, StemObservation) and isinstance(merged, StemObservation):
+            err_sweep.append(obs.features["extreme_dbh_cm"] - truth.dbh_cm)
+            err_merged.append(merged.features["extreme_dbh_cm"] - truth.dbh_cm)
+    assert len(err_sweep) >= 8
+    assert abs(np.nanmean(err_sweep)) < 1.0, err_sweep
+    assert np.nanmean(err_merged) > np.nanmean(err_sweep) + 0.5, (err_merged, err_sweep)
+    with pytest.raises(MeasureError):
+        measure_stem(dataclasses.replace(both, sweep=sweep[:-1]))

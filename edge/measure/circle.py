@@ -7,11 +7,10 @@ robust loss, a stem-lean term and its parameter covariance from the Jacobian.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-from scipy.optimize import least_squares
 
 from edge.measure.errors import MeasureError
 
@@ -141,8 +140,16 @@ def ransac_circle(
     Vectorised over the trials; deterministic for a given seed. Returns (cx, cy, r) m."""
     xy = _check_xy(xy)
     rng = np.random.default_rng(seed)
-    idx = np.array([rng.choice(len(xy), 3, replace=False) for _ in range(n_trials)])
-    a, b, c = xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]]
+    n = len(xy)
+    # three distinct indices per trial, uniform without replacement, drawn for all trials at once
+    i0 = rng.integers(0, n, n_trials)
+    i1 = rng.integers(0, n - 1, n_trials)
+    i1 += i1 >= i0
+    i2 = rng.integers(0, n - 2, n_trials)
+    lo_i, hi_i = np.minimum(i0, i1), np.maximum(i0, i1)
+    i2 += i2 >= lo_i
+    i2 += i2 >= hi_i
+    a, b, c = xy[i0], xy[i1], xy[i2]
     d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1])
              + c[:, 0] * (a[:, 1] - b[:, 1]))
     ok = np.abs(d) > 1e-12
@@ -204,7 +211,9 @@ class CircleFit:
 
     Centre at height z_ref is (cx, cy) site ENU m; the axis moves by lean (dx/dz, dy/dz) per metre
     of height. cov is s^2 (J^T J)^-1 with s^2 the robust residual variance; cov_nominal is the
-    sandwich propagation of the per-point LiDAR noise sigmas alone.
+    sandwich propagation of the per-point LiDAR noise sigmas alone (points taken independent);
+    cov_common adds what errors common to a group of points (one silhouette side's footprint
+    widening, see fit_geometric) contribute beyond that.
     """
 
     params: np.ndarray
@@ -216,6 +225,7 @@ class CircleFit:
     nominal_rms_m: float  # rms of the per-point noise sigmas
     z_ref: float
     n_points: int
+    cov_common: np.ndarray = field(default_factory=lambda: np.zeros((5, 5)))
 
     @property
     def centre(self) -> np.ndarray:
@@ -242,6 +252,91 @@ def _jacobian(p, xy, dz, sig, prior, offset):
     return jac
 
 
+def _loss_rho(loss: str, q: np.ndarray) -> np.ndarray:
+    """scipy's robust losses rho(q) at q = (residual / f_scale)^2."""
+    if loss == "linear":
+        return q
+    if loss == "huber":
+        return np.where(q <= 1, q, 2 * np.sqrt(np.maximum(q, 0.0)) - 1)
+    if loss == "cauchy":
+        return np.log1p(q)
+    if loss == "arctan":
+        return np.arctan(q)
+    if loss == "soft_l1":
+        return 2 * (np.sqrt(1 + q) - 1)
+    raise MeasureError(f"unknown robust loss {loss!r}")
+
+
+def _res_jac(p, xy, dz, sig, prior, offset):
+    """Normalised residuals (N + 2,) and their Jacobian (N + 2, 5) in one pass (_residuals and
+    _jacobian together)."""
+    n = len(xy)
+    dx = xy[:, 0] - p[0] - dz * p[3]
+    dy = xy[:, 1] - p[1] - dz * p[4]
+    dist = np.sqrt(dx * dx + dy * dy)
+    r = np.empty(n + 2)
+    r[:n] = (dist - p[2] - offset) / sig
+    r[n], r[n + 1] = p[3] / prior, p[4] / prior
+    inv = 1.0 / (np.maximum(dist, 1e-12) * sig)
+    ux, uy = dx * inv, dy * inv
+    jac = np.zeros((n + 2, 5))
+    jac[:n, 0], jac[:n, 1], jac[:n, 2] = -ux, -uy, -1.0 / sig
+    jac[:n, 3], jac[:n, 4] = -ux * dz, -uy * dz
+    jac[n, 3] = jac[n + 1, 4] = 1.0 / prior
+    return r, jac
+
+
+def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
+    """Minimise 0.5 sum f^2 rho((r_i / f)^2) over the 5 circle parameters by Levenberg-Marquardt
+    on the IRLS normal equations (J^T W J + lambda diag) dx = -J^T W r, W = rho'(q): the same
+    minimiser as scipy's least_squares with that loss (its stationarity condition J^T W r = 0),
+    without its per-call overhead (the fit runs several times per observation). Returns (x,
+    converged)."""
+    n = len(args[0])
+    d2 = 1.0 / np.asarray(x_scale, float) ** 2
+    f2 = f_scale**2
+
+    def cost_of(r):
+        return 0.5 * (f2 * _loss_rho(loss, r[:n] ** 2 / f2).sum() + r[n] ** 2 + r[n + 1] ** 2)
+
+    x = np.asarray(x0, float).copy()
+    r, jac = _res_jac(x, *args)
+    cost = cost_of(r)
+    lam = 1e-3
+    eye = np.eye(5)
+    w = np.ones(n + 2)
+    for _ in range(max_iter):
+        w[:n] = _loss_weights(loss, r[:n] ** 2 / f2)
+        jw = jac * w[:, None]
+        a = jw.T @ jac
+        g = jw.T @ r
+        diag = np.maximum(np.diag(a), 1e-12 * d2)
+        while True:
+            try:
+                dx = -np.linalg.solve(a + lam * diag * eye, g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                if lam > 1e12:
+                    return x, False
+                continue
+            x_new = x + dx
+            r_new, jac_new = _res_jac(x_new, *args)
+            cost_new = cost_of(r_new)
+            if np.isfinite(cost_new) and cost_new <= cost:
+                break
+            lam *= 10
+            if lam > 1e12:
+                return x, bool(np.all(np.isfinite(x)))
+        # scipy's default tolerances (xtol = ftol = 1e-8)
+        small = np.all(np.abs(dx) <= 1e-8 * (np.abs(x) + np.asarray(x_scale)))
+        done = small or cost - cost_new <= 1e-8 * max(cost, 1e-300)
+        x, r, jac, cost = x_new, r_new, jac_new, cost_new
+        lam = max(lam / 10, 1e-9)
+        if done:
+            return x, True
+    return x, True
+
+
 def _loss_weights(loss: str, q: np.ndarray) -> np.ndarray:
     """IRLS weights rho'(q) of scipy's losses at q = (residual / f_scale)^2."""
     if loss == "linear":
@@ -266,8 +361,11 @@ def fit_geometric(
     f_scale_sigmas: float = 2.0,
     lean_prior_sigma: float = 0.1,
     offsets: np.ndarray | None = None,
+    common_sigma: np.ndarray | None = None,
+    groups: np.ndarray | None = None,
 ) -> CircleFit:
-    """Geometric (orthogonal distance) circle fit with a leaning axis and a robust loss.
+    """Geometric (orthogonal distance) circle fit with a leaning axis and a robust loss
+    (Levenberg-Marquardt, the same minimiser as scipy.optimize.least_squares with that loss).
 
     Residuals are the radial distances divided by the per-point noise sigmas (the maximum-
     likelihood weighting for noise along the rays). xy: (N, 2) site EN m; z: (N,) heights m;
@@ -275,7 +373,9 @@ def fit_geometric(
     f_scale_sigmas: the robust loss scale in sigmas; lean_prior_sigma: zero-mean prior on dx/dz
     and dy/dz; offsets: (N,) expected outward radial offsets of the points (m), 0 by default.
     cov_nominal = (J^T W J)^-1; cov scales it by the normalised residual variance when that
-    exceeds 1.
+    exceeds 1. common_sigma (N,) m and groups (N,) int (-1: none): a part of the points' sigma
+    that is one error common to all points of a group; cov_common is its propagation beyond the
+    independent share already in cov_nominal (influence vectors summed per group).
     """
     xy = _check_xy(xy)
     z = np.asarray(z, dtype=np.float64)
@@ -284,13 +384,9 @@ def fit_geometric(
     x0 = np.array([init[0], init[1], init[2], 0.0, 0.0])
     off = np.zeros(len(xy)) if offsets is None else np.asarray(offsets, dtype=np.float64)
     args = (xy, dz, sig, lean_prior_sigma, off)
-    res = least_squares(
-        _residuals, x0, jac=_jacobian, args=args, loss=loss, f_scale=f_scale_sigmas,
-        method="trf", x_scale=np.array([0.05, 0.05, 0.05, 0.1, 0.1]),
-    )
-    if not res.success or not np.all(np.isfinite(res.x)) or res.x[2] <= 0:
-        raise MeasureError(f"geometric circle fit did not converge: {res.message}")
-    p = res.x
+    p, ok = _robust_lm(x0, args, loss, f_scale_sigmas, np.array([0.05, 0.05, 0.05, 0.1, 0.1]))
+    if not ok or not np.all(np.isfinite(p)) or p[2] <= 0:
+        raise MeasureError("geometric circle fit did not converge")
     n = len(xy)
     rn = _residuals(p, *args)[:n]  # normalised residuals
     w = _loss_weights(loss, (rn / f_scale_sigmas) ** 2)
@@ -305,6 +401,17 @@ def fit_geometric(
     dof = max(1.0, float(w.sum()) - 3.0)
     s2 = float((w * rn**2).sum() / dof)
     r_m = rn * sig
+    cov_common = np.zeros((5, 5))
+    if common_sigma is not None and groups is not None:
+        grp = np.asarray(groups)
+        e = np.sqrt(w) * np.asarray(common_sigma, float) / sig
+        infl = (cov_nominal @ jw[:n].T) * (np.sqrt(w) * e)[None, :]  # (5, N) per-point influence
+        for g in np.unique(grp[grp >= 0]):
+            hg = infl[:, grp == g]
+            tot = hg.sum(axis=1)
+            cov_common += np.outer(tot, tot) - hg @ hg.T
+        vals, vecs = np.linalg.eigh(0.5 * (cov_common + cov_common.T))
+        cov_common = (vecs * np.clip(vals, 0, None)) @ vecs.T
     return CircleFit(
         params=p,
         cov=cov_nominal * max(s2, 1.0),
@@ -315,6 +422,7 @@ def fit_geometric(
         nominal_rms_m=float(np.sqrt((w * sig**2).sum() / w.sum())),
         z_ref=float(z_ref),
         n_points=n,
+        cov_common=cov_common,
     )
 
 
@@ -338,33 +446,62 @@ def fit_robust(
     lean_prior_sigma: float = 0.1,
     inlier_sigmas: float = 3.0,
     algebraic: str = "taubin",
+    init: tuple[float, float, float] | None = None,
+    offsets: np.ndarray | None = None,
+    extra_sigma: np.ndarray | None = None,
+    groups: np.ndarray | None = None,
+    max_fits: int = 3,
 ) -> tuple[CircleFit, np.ndarray]:
     """The stem-section fit: MSAC initialisation (algebraic where that fails), geometric fit
     with the robust loss on the points near it, then refits on the points within inlier_sigmas
     of the fit (a robust loss alone still leans towards many one-sided mixed pixels). Returns
-    the fit and the (N,) inlier mask."""
+    the fit and the (N,) inlier mask.
+
+    init (cx, cy, r): a known start (e.g. the breast-height fit for points already selected as
+    its inliers); without it, an algebraic (Taubin) fit that has every point within the inlier
+    tolerance is the start (MSAC would find the same consensus set), else MSAC. offsets (N,):
+    expected outward radial offsets of the points (m); extra_sigma (N,): radial 1-sigma (m)
+    added in quadrature to the LiDAR noise (e.g. beam-footprint edge samples); groups (N,) int
+    (-1: none): extra_sigma is one error common to the points of a group (see fit_geometric);
+    max_fits: geometric fits at most (refits while the inlier set changes)."""
     xy = _check_xy(xy)
     sensor_xy = np.asarray(sensor_xy, dtype=np.float64)
     rng = np.linalg.norm(xy - sensor_xy, axis=1)
     tol = inlier_sigmas * max(1e-3, float(np.median(np.hypot(range_sigma_m,
                                                             angle_sigma_rad * rng))))
-    try:
-        init = ransac_circle(xy, tol)
-    except MeasureError:
-        init = algebraic_fit(xy, algebraic, trim_iterations=2)
-    keep = np.abs(np.hypot(xy[:, 0] - init[0], xy[:, 1] - init[1]) - init[2]) < tol
+    if init is None:
+        try:
+            alg = fit_taubin(xy)
+            d_alg = np.abs(np.hypot(xy[:, 0] - alg[0], xy[:, 1] - alg[1]) - alg[2])
+            if np.all(d_alg < tol):
+                init = alg
+        except MeasureError:
+            pass
+    if init is None:
+        try:
+            init = ransac_circle(xy, tol)
+        except MeasureError:
+            init = algebraic_fit(xy, algebraic, trim_iterations=2)
+    off = np.zeros(len(xy)) if offsets is None else np.asarray(offsets, np.float64)
+    extra2 = 0.0 if extra_sigma is None else np.asarray(extra_sigma, np.float64) ** 2
+    keep = np.abs(np.hypot(xy[:, 0] - init[0], xy[:, 1] - init[1]) - init[2] - off) < tol
     fit = None
-    for _ in range(3):
+    for _ in range(max_fits):
         sig = radial_point_sigmas(xy, sensor_xy, np.array(init[:2]), range_sigma_m,
                                   angle_sigma_rad, beam_divergence_rad,
                                   float(np.clip(init[2], 0.02, 1.0)))
+        sig = np.sqrt(sig**2 + extra2)
         if keep.sum() < 5:
             raise MeasureError(f"only {int(keep.sum())} inliers left for the circle fit")
         fit = fit_geometric(xy[keep], z[keep], z_ref, init, sig[keep], loss=loss,
-                            f_scale_sigmas=f_scale_sigmas, lean_prior_sigma=lean_prior_sigma)
+                            f_scale_sigmas=f_scale_sigmas, lean_prior_sigma=lean_prior_sigma,
+                            offsets=off[keep],
+                            common_sigma=None if extra_sigma is None else
+                            np.broadcast_to(np.asarray(extra_sigma, float), (len(xy),))[keep],
+                            groups=None if groups is None else np.asarray(groups)[keep])
         init = tuple(fit.params[:3])
         scale = max(1.0, fit.residual_rms_m / max(fit.nominal_rms_m, 1e-9))
-        new_keep = np.abs(circle_residuals(fit, xy, z)) < inlier_sigmas * scale * sig
+        new_keep = np.abs(circle_residuals(fit, xy, z) - off) < inlier_sigmas * scale * sig
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep

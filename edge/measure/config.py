@@ -41,7 +41,10 @@ class MeasureConfig:
     lean_prior_sigma: float = 0.10  # prior on the stem lean dx/dz, dy/dz (about 6 degrees)
     inlier_sigmas: float = 3.0  # points within this many sigmas of the circle are inliers
     # --- extreme points ---
-    beam_divergence_rad: float = 0.003  # VLP-16 datasheet horizontal divergence
+    # the beam footprint, full width (exit_width + divergence x range): a return fires while the
+    # footprint clips the stem, so silhouettes are widened and edge samples are off the surface
+    beam_divergence_rad: float = 0.003  # VLP-16 datasheet horizontal divergence (full angle)
+    beam_exit_width_m: float = 0.0127  # VLP-16 datasheet beam width at the exit window
     ring_gap_rad: float = 0.0044  # elevation gap (0.25 deg) that separates two rings
     ring_margin_m: float = 0.3  # rings are taken whole: points this far beyond the slice range
     # --- quality gates ---

@@ -7,11 +7,19 @@ instead: d = rho_f + r and r = d sin(theta) give r = rho_f sin(theta) / (1 - sin
 convex section the mean caliper width over view directions equals girth / pi (Cauchy), so this is
 the natural one-view estimator of the tape DBH.
 
-Per ring (one laser, one sweep) the two edge azimuths are quantised by the azimuth step (each edge
-sample lies U(0, step) inside the true edge) and widened by the beam divergence (the return fires
-while the beam still clips the stem: within [0, div/2] outside). Both are corrected on average and
-their variance kept; they are common to all rings of one sweep (the lasers fire at the same
-azimuths).
+Per ring (one laser in one sweep: a window of merged sweeps has a different sensor position per
+sweep, so a ring is never taken across sweeps) the two edge azimuths are quantised by the azimuth
+step (the outermost sample lies U(0, step) inside the edge) and widened by the beam footprint: a
+return fires while any part of the footprint clips the stem, and the footprint's half-width at
+range rho is w = (exit_width + divergence x rho) / 2 (VLP-16 datasheet: 12.7 mm at the window,
+3.0 mrad), i.e. a half-angle w / rho. How much of that margin still gives a stem-like range is
+not known from one return: where the background lies within the sensor's merge window the clipped
+return is a mixed pixel at the energy-weighted mean range, pulled off the stem (and dropped as a
+non-inlier) the more the smaller the clipped fraction; with no such background it is a clean stem
+range out to the full w. So the widening of an edge lies in [0, w / rho]: it is corrected by its
+midpoint and booked with the largest variance any distribution on that interval can have,
+(w / rho)^2 / 4 (common to all rings: the same physics at the same range). The quantisation phase
+differs between sweeps, so its variance averages over the sweeps of the window.
 Frame: horizontal site EN metres; angles in radians.
 """
 
@@ -23,19 +31,112 @@ import numpy as np
 
 from edge.measure.errors import MeasureError
 
-__all__ = ["ExtremeEstimate", "extreme_points_diameter", "ring_labels"]
+__all__ = [
+    "ExtremeEstimate",
+    "edge_geometry",
+    "edge_offset_moments",
+    "extreme_points_diameter",
+    "footprint_half_width_m",
+    "ring_labels",
+]
 
 
-def ring_labels(xyz: np.ndarray, sensor_xyz: np.ndarray, gap_rad: float = 0.0044) -> np.ndarray:
-    """(N,) int ring index per point from the beam elevation seen from its sensor position:
-    sorted elevations split where consecutive ones differ by more than gap_rad."""
+def ring_labels(
+    xyz: np.ndarray, sensor_xyz: np.ndarray, gap_rad: float = 0.0044,
+    sweep: np.ndarray | None = None,
+) -> np.ndarray:
+    """(N,) int ring index per point, one per (sweep, laser): within each sweep (sweep (N,) int;
+    None: all one sweep) the beam elevations seen from each point's sensor position, sorted,
+    split where consecutive ones differ by more than gap_rad. A window of merged sweeps sees the
+    stem from several sensor positions; a ring across sweeps would mix their silhouettes."""
     v = xyz - sensor_xyz
     elev = np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1]))
-    order = np.argsort(elev)
-    breaks = np.concatenate([[0], (np.diff(elev[order]) > gap_rad).astype(int)])
+    sw = np.zeros(len(xyz), dtype=np.int64) if sweep is None else np.asarray(sweep, np.int64)
+    order = np.lexsort((elev, sw))
+    new_sweep = np.diff(sw[order]) != 0
+    breaks = np.concatenate([[0], ((np.diff(elev[order]) > gap_rad) | new_sweep).astype(int)])
     labels = np.empty(len(xyz), dtype=int)
     labels[order] = np.cumsum(breaks)
     return labels
+
+
+def footprint_half_width_m(range_m, exit_width_m: float, divergence_rad: float):
+    """Half-width (m) of the beam footprint at range_m: (exit width + divergence x range) / 2."""
+    return 0.5 * (exit_width_m + divergence_rad * np.asarray(range_m, dtype=np.float64))
+
+
+def edge_geometry(
+    xy: np.ndarray, sensor_xy: np.ndarray, rings: np.ndarray, *, exit_width_m: float,
+    divergence_rad: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per point (N,): its lateral distance (m, at its range) from its ring's outermost sample on
+    the nearer side, the footprint half-width w (m) at its range and the ring's azimuth step
+    as a lateral distance at its range (m; the mean spacing of the ring's samples), and the side
+    of the silhouette it is nearer to (0: the lower azimuth, 1: the upper).
+
+    The outermost sample of a ring fired while its footprint still clipped the stem, so it lies
+    up to w outside the true silhouette; a sample whose beam centre passes outside the silhouette
+    (lateral distance < w from the outermost one) reports the stem range at a point radially up
+    to w off the surface, outward (at the silhouette the ray is tangent, so a lateral offset is a
+    radial one)."""
+    xy = np.asarray(xy, np.float64)
+    sxy = np.asarray(sensor_xy, np.float64)
+    lat_out = np.full(len(xy), np.inf)
+    w_out = np.zeros(len(xy))
+    step_out = np.zeros(len(xy))
+    side_out = np.zeros(len(xy), dtype=np.int64)
+    if len(xy) == 0:
+        return lat_out, w_out, step_out, side_out
+    v = xy - sxy
+    rng = np.hypot(v[:, 0], v[:, 1])
+    order = np.argsort(rings, kind="stable")
+    r_sorted = rings[order]
+    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
+    counts = np.diff(np.concatenate([starts, [len(xy)]]))
+    # each ring's mean direction as the reference azimuth (a ring covers well under 180 deg)
+    ref = np.add.reduceat(v[order] / np.maximum(rng[order], 1e-9)[:, None], starts, axis=0)
+    ref = np.repeat(ref / np.maximum(np.linalg.norm(ref, axis=1), 1e-12)[:, None], counts,
+                    axis=0)
+    vo = v[order]
+    az = np.arctan2(ref[:, 0] * vo[:, 1] - ref[:, 1] * vo[:, 0], (vo * ref).sum(axis=1))
+    lo = np.repeat(np.minimum.reduceat(az, starts), counts)
+    hi = np.repeat(np.maximum.reduceat(az, starts), counts)
+    lat_out[order] = rng[order] * np.minimum(az - lo, hi - az)
+    w_out[order] = footprint_half_width_m(rng[order], exit_width_m, divergence_rad)
+    step_out[order] = rng[order] * (hi - lo) / np.maximum(np.repeat(counts, counts) - 1, 1)
+    side_out[order] = (hi - az < az - lo).astype(np.int64)
+    return lat_out, w_out, step_out, side_out
+
+
+def edge_offset_moments(
+    lat_m: np.ndarray, w_m: np.ndarray, step_m: np.ndarray, k: int = 8
+) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, 1-sigma) of the outward radial offset (m) of a sample lat_m from its ring's
+    outermost sample: the outermost one lies eps - u outside the true silhouette, with the
+    footprint widening eps in [0, w] and the azimuth quantisation u ~ U(0, step); a sample lat
+    further in lies x = eps - u - lat outside, and off the surface by max(x, 0) (outside the
+    silhouette the ray is tangent: a lateral offset is radial; inside it is a surface sample).
+
+    The mean takes eps uniform on [0, w]; the spread takes the distribution of eps on [0, w] with
+    the largest variance (half at 0, half at w; how far the clipped returns still give a stem
+    range depends on the unknown background, see edge.measure.extreme), as the extreme-points
+    candidate does. Midpoint quadrature over u (and eps), k nodes each."""
+    q = (np.arange(k) + 0.5) / k
+    w = np.asarray(w_m, float)[:, None, None]
+    u = np.asarray(step_m, float)[:, None, None] * q[None, None, :]
+    lat = np.asarray(lat_m, float)[:, None, None]
+    mean = np.maximum(w * q[None, :, None] - u - lat, 0.0).mean(axis=(1, 2))
+    x_w = np.maximum(w - u - lat, 0.0)[:, 0, :]  # eps = w (eps = 0 gives x = 0)
+    m2 = 0.5 * x_w.mean(axis=1)
+    var = 0.5 * (x_w**2).mean(axis=1) - m2**2 + (m2 - mean) ** 2
+    return mean, np.sqrt(np.maximum(var, 0.0))
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a small 1-D array without its per-call overhead."""
+    x = np.sort(x)
+    m = len(x) // 2
+    return float(0.5 * (x[m] + x[~m]))
 
 
 @dataclass(frozen=True)
@@ -67,32 +168,44 @@ def extreme_points_diameter(
     range_sigma_m: float,
     angle_sigma_rad: float,
     beam_divergence_rad: float = 0.003,
+    beam_exit_width_m: float = 0.0127,
     min_ring_points: int = 3,
     occluder_xy: np.ndarray | None = None,
+    n_sweeps: int = 1,
 ) -> ExtremeEstimate:
     """Silhouette-based radius and centre from the stem's inlier points, ring by ring.
 
     xy, sensor_xy: (N, 2) site EN m; rings: (N,) ring labels; centre_guess: (2,) EN m (e.g. the
     circle fit's centre, only used to orient angles); occluder_xy: (M, 2) other points of the
     candidate (not the stem's): a ring whose silhouette edge has one of them in front of the stem
-    within three azimuth steps is occluded there and left out. Raises MeasureError without a
-    usable ring.
+    within three azimuth steps is occluded there and left out; n_sweeps: how many sweeps the
+    rings come from (their azimuth quantisation phases are independent). Raises MeasureError
+    without a usable ring.
     """
     occ = np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float)
-    radii, centres, steps, halves, fronts, dists = [], [], [], [], [], []
+    radii, centres, steps, halves, fronts, dists, widen = [], [], [], [], [], [], []
     n_central: list[int] = []
-    for ring in np.unique(rings):
-        sel = rings == ring
-        if sel.sum() < min_ring_points:
+    order = np.argsort(rings, kind="stable")
+    r_sorted = np.asarray(rings)[order]
+    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
+    ends = np.concatenate([starts[1:], [len(order)]])
+    for lo_i, hi_i in zip(starts, ends, strict=True):
+        if hi_i - lo_i < min_ring_points:
             continue
+        sel = order[lo_i:hi_i]
         s_k = sensor_xy[sel].mean(axis=0)
         v = xy[sel] - s_k
         c_dir = centre_guess - s_k
         c_dir = c_dir / max(np.linalg.norm(c_dir), 1e-9)
         az = np.arctan2(c_dir[0] * v[:, 1] - c_dir[1] * v[:, 0], v @ c_dir)
         az_sorted = np.sort(az)
-        step = float(np.median(np.diff(az_sorted)))
-        half = 0.5 * (az_sorted[-1] - az_sorted[0] + step - 0.5 * beam_divergence_rad)
+        step = _median(np.diff(az_sorted))
+        # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
+        rng_all = np.linalg.norm(v, axis=1)
+        rng_edge = 0.5 * (rng_all[np.argmin(az)] + rng_all[np.argmax(az)])
+        w_ang = footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad) / max(
+            rng_edge, 1e-3)
+        half = 0.5 * (az_sorted[-1] - az_sorted[0] + step) - 0.5 * w_ang
         if not (0 < half < 1.2):
             continue
         bis = 0.5 * (az_sorted[-1] + az_sorted[0])
@@ -107,7 +220,7 @@ def extreme_points_diameter(
         rng = np.linalg.norm(v[central], axis=1)
         ac = a[central]
         d_i = rng / (np.cos(ac) - np.sqrt(np.maximum(s**2 - np.sin(ac) ** 2, 0.0)))
-        d_k = float(np.median(d_i))
+        d_k = _median(d_i)
         rho_f = d_k * (1 - s)
         r = rho_f * s / (1 - s)
         if len(occ):
@@ -128,15 +241,16 @@ def extreme_points_diameter(
         halves.append(half)
         fronts.append(rho_f)
         dists.append(rho_f + r)
+        widen.append(float(w_ang))
     if not radii:
         raise MeasureError("no ring with enough points for the extreme-points diameter")
     # a ring cut by an occluder or by the end of the stem sees a narrower silhouette, never a
     # wider one: drop rings narrower than the median by more than two azimuth steps
     halves_a = np.array(halves)
     full = halves_a >= np.median(halves_a) - 2 * np.median(steps) / 2
-    radii, centres, steps, halves, fronts, dists, n_central = (
+    radii, centres, steps, halves, fronts, dists, n_central, widen = (
         [v for v, ok in zip(lst, full, strict=True) if ok]
-        for lst in (radii, centres, steps, halves, fronts, dists, n_central)
+        for lst in (radii, centres, steps, halves, fronts, dists, n_central, widen)
     )
     n = len(radii)
     radii_a = np.array(radii)
@@ -147,12 +261,14 @@ def extreme_points_diameter(
     rho_f = float(np.mean(fronts))
     d = float(np.mean(dists))
     s = np.sin(half)
-    # per-edge azimuth variance: quantisation and divergence common to the rings, noise averages
-    # the widening's distribution within [0, div/2] is not known: take the largest variance any
-    # distribution on that interval can have, (div/2)^2 / 4
-    var_edge = step**2 / 12 + (0.5 * beam_divergence_rad) ** 2 / 4 + angle_sigma_rad**2 / n
-    var_half = var_edge / 2
-    var_bis = var_edge / 2
+    # per-edge azimuth variance: quantisation common to the rings of one sweep (independent
+    # between sweeps), angle noise averages over the rings; the footprint widening's distribution
+    # within [0, w_ang] is not known: the largest variance any distribution on that interval can
+    # have, w_ang^2 / 4, the same at both edges (the same physics), so not halved for the width
+    w_ang = float(np.mean(widen))
+    var_edge = step**2 / 12 / max(1, n_sweeps) + angle_sigma_rad**2 / n
+    var_half = var_edge / 2 + w_ang**2 / 4
+    var_bis = var_edge / 2 + w_ang**2 / 8
     dr_dhalf = rho_f * np.cos(half) / (1 - s) ** 2
     dr_drho = s / (1 - s)
     var_rho = (np.pi / 2) * range_sigma_m**2 / sum(n_central)  # variance of a median

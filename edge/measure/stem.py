@@ -23,7 +23,13 @@ from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
 from edge.measure.correction import IDENTITY, Corrector
 from edge.measure.errors import MeasureError
-from edge.measure.extreme import ExtremeEstimate, extreme_points_diameter, ring_labels
+from edge.measure.extreme import (
+    ExtremeEstimate,
+    edge_geometry,
+    edge_offset_moments,
+    extreme_points_diameter,
+    ring_labels,
+)
 from edge.measure.gates import (
     arc_coverage,
     arc_degrees,
@@ -52,32 +58,54 @@ class _Candidate:
     centre: np.ndarray
     var_lidar: float  # cm^2
     var_fit: float  # cm^2
+    var_edge: float  # cm^2, the footprint widening common to a silhouette side (shared by all
+    #   circle-kind candidates: the same physical edges)
     kind: str  # "circle" | "extreme": which shape-error model applies
     excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
-    cov_lidar: np.ndarray  # m^2
+    cov_lidar: np.ndarray  # m^2 (including the common edge part)
     cov_fit: np.ndarray  # m^2
 
 
-def _validate(points: StemPoints) -> tuple[np.ndarray, np.ndarray]:
+def _validate(points: StemPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xyz = np.asarray(points.xyz, dtype=np.float64)
     sensor = np.asarray(points.sensor_xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or sensor.shape != xyz.shape:
         raise MeasureError(
             f"StemPoints.xyz and sensor_xyz must both be (N, 3), got {xyz.shape} and {sensor.shape}"
         )
+    if points.sweep is None:
+        sweep = np.zeros(len(xyz), dtype=np.int64)
+    else:
+        sweep = np.asarray(points.sweep).astype(np.int64, copy=False).reshape(-1)
+        if sweep.shape != (len(xyz),):
+            raise MeasureError(f"StemPoints.sweep must be (N,) = ({len(xyz)},), got {sweep.shape}")
     good = np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(sensor), axis=1)
-    return xyz[good], sensor[good]
+    return xyz[good], sensor[good], sweep[good]
 
 
-def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig) -> CircleFit:
+def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
+         init: tuple[float, float, float] | None = None, offsets=None, extra=None,
+         groups=None, max_fits: int = 3) -> CircleFit:
     fit, _ = fit_robust(
         xy, z, z_ref, sensor_xy, range_sigma_m=points.range_sigma_m,
         angle_sigma_rad=points.angle_sigma_rad, beam_divergence_rad=cfg.beam_divergence_rad,
         loss=cfg.robust_loss, f_scale_sigmas=cfg.f_scale_sigmas,
         lean_prior_sigma=cfg.lean_prior_sigma, inlier_sigmas=cfg.inlier_sigmas,
-        algebraic=cfg.algebraic,
+        algebraic=cfg.algebraic, init=init, offsets=offsets, extra_sigma=extra, groups=groups,
+        max_fits=max_fits,
     )
     return fit
+
+
+def _group_medians(labels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique labels, median of values per label), vectorised (np.median per group)."""
+    order = np.lexsort((values, labels))
+    lab, val = labels[order], values[order]
+    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    counts = np.diff(np.concatenate([starts, [len(lab)]]))
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return lab[starts], 0.5 * (val[lo] + val[hi])
 
 
 def _circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> _Candidate:
@@ -89,15 +117,15 @@ def _circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> _Candi
     var_fit = max(0.0, 4e4 * fit.cov[2, 2] - var_lidar) + 4e4 * eiv**2
     excess = unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m, fit.weights.sum() - 3)
     cov_lidar = fit.cov_nominal[:2, :2]
-    return _Candidate(name, dbh, fit.centre.copy(), var_lidar, var_fit, "circle",
-                      excess / max(fit.radius, 1e-3), cov_lidar,
-                      unc.psd(fit.cov[:2, :2] - cov_lidar))
+    return _Candidate(name, dbh, fit.centre.copy(), var_lidar, var_fit,
+                      4e4 * fit.cov_common[2, 2], "circle", excess / max(fit.radius, 1e-3),
+                      cov_lidar + fit.cov_common[:2, :2], unc.psd(fit.cov[:2, :2] - cov_lidar))
 
 
 def _extreme_candidate(ext: ExtremeEstimate) -> _Candidate:
     return _Candidate(
-        "extreme", 200.0 * ext.radius_m, ext.centre_en, 4e4 * ext.var_radius, 0.0, "extreme",
-        0.0, ext.cov_centre, np.zeros((2, 2)),
+        "extreme", 200.0 * ext.radius_m, ext.centre_en, 4e4 * ext.var_radius, 0.0, 0.0,
+        "extreme", 0.0, ext.cov_centre, np.zeros((2, 2)),
     )
 
 
@@ -111,7 +139,7 @@ def measure_stem(
     that failed (see edge.measure.gates). Raises MeasureError only for malformed arrays.
     """
     cfg = config or MeasureConfig()
-    xyz, sensor = _validate(points)
+    xyz, sensor, sweep = _validate(points)
     if (reason := too_few_points(len(xyz), cfg.min_points)) is not None:
         return Rejection(reason, f"{len(xyz)} finite points in the candidate")
     xy_all, sxy_all = xyz[:, :2], sensor[:, :2]
@@ -150,9 +178,32 @@ def measure_stem(
     band = Band(band.mask & own, band.low_m, band.high_m)
     if (reason := too_few_points(band.n, cfg.min_band_points)) is not None:
         return Rejection(reason, f"{band.n} points in the band's main cluster")
-    bxy, bz, bsxy = xy_all[band.mask], xyz[band.mask, 2], sxy_all[band.mask]
+    # rings are per (sweep, laser): each sweep of a window sees the stem from its own position
+    rings = ring_labels(xyz, sensor, cfg.ring_gap_rad, sweep)
+    # edge samples (a footprint clipping a ring's silhouette) lie off the surface, outward: the
+    # circle fits take their expected offset and spread from the beam geometry (edge_geometry)
+    lat = np.full(len(xyz), np.inf)
+    w_fp = np.zeros(len(xyz))
+    st_fp = np.zeros(len(xyz))
+    side = np.zeros(len(xyz), dtype=np.int64)
+    lat[own], w_fp[own], st_fp[own], side[own] = edge_geometry(
+        xy_all[own], sxy_all[own], rings[own], exit_width_m=cfg.beam_exit_width_m,
+        divergence_rad=cfg.beam_divergence_rad)
+    # samples within w of the outermost one may be off the surface (edge_offset_moments): fitted
+    # with their expected outward offset and its spread added to their radial sigma
+    off_all = np.zeros(len(xyz))
+    ext_all = np.zeros(len(xyz))
+    clip = lat < w_fp
+    off_all[clip], ext_all[clip] = edge_offset_moments(lat[clip], w_fp[clip], st_fp[clip])
+    # the widening of one silhouette side is one physical error for all its rings (the same
+    # background behind it): a group of the fit's common errors
+    grp_all = np.where(clip, side, -1)
+    surf = band.mask  # all band points: edge samples enter with their offsets and sigmas
+    bxy, bz = xy_all[surf], xyz[surf, 2]
     try:
-        fit = _fit(bxy, bz, z_ref, bsxy, points, cfg)
+        fit = _fit(xy_all[surf], xyz[surf, 2], z_ref, sxy_all[surf], points, cfg,
+                   offsets=off_all[surf], extra=ext_all[surf],
+                   groups=grp_all[surf])
     except MeasureError as exc:
         return Rejection("fit_failed", str(exc))
     tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
@@ -173,7 +224,9 @@ def measure_stem(
     # --- neighbouring slices: agreement gate and the "slices" candidate ------------------------
     sl_range = (height >= cfg.slice_low_m) & (height < cfg.slice_high_m)
     resid_all = circle_residuals(fit, xy_all, xyz[:, 2])
-    stem_pts = sl_range & own & (np.abs(resid_all) < tol)
+    near_fit = own & (np.abs(resid_all) < tol)
+    stem_pts = sl_range & near_fit
+    start = tuple(fit.params[:3])
     sl_dbh, sl_sig = [], []
     for sl in neighbour_slices(height, low_m=cfg.slice_low_m, high_m=cfg.slice_high_m,
                                slice_height_m=cfg.slice_height_m):
@@ -181,7 +234,9 @@ def measure_stem(
         if m.sum() < cfg.min_slice_points:
             continue
         try:
-            f = _fit(xy_all[m], xyz[m, 2], ground_z + sl.centre_m, sxy_all[m], points, cfg)
+            f = _fit(xy_all[m], xyz[m, 2], ground_z + sl.centre_m, sxy_all[m], points, cfg,
+                     init=start, offsets=off_all[m], extra=ext_all[m], groups=grp_all[m],
+                     max_fits=1)
         except MeasureError:
             continue
         sl_dbh.append(200 * f.radius)
@@ -191,7 +246,9 @@ def measure_stem(
     outside = stem_pts & ~band.mask
     if outside.sum() >= cfg.min_band_points:
         try:
-            f = _fit(xy_all[outside], xyz[outside, 2], z_ref, sxy_all[outside], points, cfg)
+            f = _fit(xy_all[outside], xyz[outside, 2], z_ref, sxy_all[outside], points, cfg,
+                     init=start, offsets=off_all[outside], extra=ext_all[outside],
+                     groups=grp_all[outside], max_fits=1)
             if 0.5 * cfg.min_dbh_cm < 200 * f.radius < 2 * cfg.max_dbh_cm:
                 candidates.append(_circle_candidate("slices", f, points.range_sigma_m))
         except MeasureError:
@@ -200,18 +257,18 @@ def measure_stem(
     # --- extreme points ----------------------------------------------------------------------
     # whole rings whose median height is in the slice range (a ring's sides lie higher or lower
     # than its front, so cutting by height would narrow its silhouette)
-    rings = ring_labels(xyz, sensor, cfg.ring_gap_rad)
-    ring_pts = own & (np.abs(resid_all) < tol)
-    ids, inv = np.unique(rings, return_inverse=True)
-    med_h = np.array([np.median(height[rings == i]) for i in ids])
-    ring_ok = ((med_h >= cfg.slice_low_m) & (med_h < cfg.slice_high_m))[inv]
-    ring_pts &= ring_ok
+    ring_pts = near_fit.copy()
+    ids, med_h = _group_medians(rings, height)
+    ok_ids = ids[(med_h >= cfg.slice_low_m) & (med_h < cfg.slice_high_m)]
+    ring_pts &= np.isin(rings, ok_ids)
     try:
         ext = extreme_points_diameter(
             xy_all[ring_pts], sxy_all[ring_pts], rings[ring_pts], fit.centre,
             range_sigma_m=points.range_sigma_m, angle_sigma_rad=points.angle_sigma_rad,
             beam_divergence_rad=cfg.beam_divergence_rad,
+            beam_exit_width_m=cfg.beam_exit_width_m,
             occluder_xy=xy_all[in_range & ~own],
+            n_sweeps=len(np.unique(sweep[ring_pts])),
         )
         candidates.append(_extreme_candidate(ext))
     except MeasureError:
@@ -226,10 +283,14 @@ def measure_stem(
         for a in candidates]) + np.diag([c.excess_rel**2 for c in candidates]))
     # noise: circle and slices use disjoint points; the extreme points share theirs and the
     # azimuth sampling with both, counted as fully correlated (conservative)
-    s_noise = np.sqrt([c.var_lidar + c.var_fit for c in candidates])
+    s_noise = np.sqrt([c.var_lidar + c.var_fit + c.var_edge for c in candidates])
     kinds = np.array([c.kind == "extreme" for c in candidates])
     c_noise = np.where(kinds[:, None] != kinds[None, :], np.outer(s_noise, s_noise), 0.0)
     c_noise += np.diag(s_noise**2)
+    # the circles' common edge parts come from the same silhouette edges: fully correlated
+    s_edge = np.sqrt([c.var_edge for c in candidates])
+    same_circ = ~kinds[:, None] & ~kinds[None, :] & ~np.eye(len(candidates), dtype=bool)
+    c_noise += np.where(same_circ, np.outer(s_edge, s_edge), 0.0)
     rec = reconcile(names, dbh, c_noise + c_shape, rule=cfg.reconcile_rule,
                     alpha=cfg.reconcile_alpha)
     idx = [names.index(n) for n in rec.used]
@@ -251,7 +312,11 @@ def measure_stem(
     corr = np.where(kinds[:, None] != kinds[None, :], 1.0, 0.0)[np.ix_(idx, idx)] + np.eye(len(idx))
     s_lidar = np.sqrt([c.var_lidar for c in used])
     s_fit = np.sqrt([c.var_fit for c in used])
-    var["lidar"] = float((w * s_lidar) @ corr @ (w * s_lidar))
+    s_edge_u = np.sqrt([c.var_edge for c in used])
+    circ_u = np.array([c.kind != "extreme" for c in used])
+    corr_edge = np.where(circ_u[:, None] & circ_u[None, :], 1.0, corr)
+    var["lidar"] = float((w * s_lidar) @ corr @ (w * s_lidar)) + float(
+        (w * s_edge_u) @ corr_edge @ (w * s_edge_u))
     var["fit"] = float((w * s_fit) @ corr @ (w * s_fit))
     shape_sub = c_shape[np.ix_(idx, idx)]
     var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
