@@ -54,29 +54,52 @@ def mask_polygons(mask: np.ndarray, offset: tuple[int, int] = (0, 0),
     up = cv2.copyMakeBorder(up, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     contours, _ = cv2.findContours(up, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     polys: list[tuple[float, np.ndarray]] = []
+    shift = np.asarray(offset, np.float64) + (-1.0 + 0.5) / k
     for c in contours:
-        c = cv2.approxPolyDP(c, k * epsilon_px, True).reshape(-1, 2).astype(np.float64)
-        pts = (c - 1.0 + 0.5) / k                  # back to the original mask's pixel edges
+        c = cv2.approxPolyDP(c, k * epsilon_px, True)
+        # back to the original mask's pixel edges, in full-image coordinates (exact: the
+        # values are multiples of 1/4)
+        pts = c.reshape(-1, 2) * (1.0 / k) + shift
         if pts.shape[0] < 3:
             x0, y0 = pts.min(axis=0)
             x1, y1 = pts.max(axis=0)
             pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-        area = abs(cv2.contourArea(pts.astype(np.float32)))
-        polys.append((area, pts + np.asarray(offset, np.float64)))
+            area = (x1 - x0) * (y1 - y0)
+        else:
+            area = abs(cv2.contourArea(c)) / (k * k)
+        polys.append((area, pts))
     polys.sort(key=lambda p: -p[0])
     return [p for _, p in polys]
 
 
 def _merge_polygons(polys: list[np.ndarray]) -> np.ndarray:
     """One polygon from several (YOLO-seg holds one per object): each further part is joined
-    to the running outline by a zero-width bridge from its nearest vertex."""
-    merged = polys[0]
-    for part in polys[1:]:
-        d = np.linalg.norm(merged[:, None, :] - part[None, :, :], axis=2)
-        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
-        loop = np.concatenate([part[j:], part[: j + 1]])
-        merged = np.concatenate([merged[: i + 1], loop, merged[i:]])
-    return merged
+    to the largest part by a zero-width bridge between their nearest vertices (all parts in
+    one distance computation; parts bridged at the same vertex follow one another)."""
+    main = polys[0]
+    if len(polys) == 1:
+        return main
+    parts = polys[1:]
+    sizes = np.array([p.shape[0] for p in parts])
+    allp = np.concatenate(parts)
+    diff = main[:, None, :] - allp[None, :, :]
+    d = np.einsum("ijk,ijk->ij", diff, diff)                  # squared distances (M, N)
+    col_min = d.min(axis=0)
+    col_arg = d.argmin(axis=0)
+    starts = np.cumsum(sizes) - sizes
+    owner = np.repeat(np.arange(sizes.size), sizes)
+    best = np.lexsort((col_min, owner))[starts]               # nearest vertex of each part
+    best_j = best.tolist()
+    at = col_arg[best].tolist()                               # main vertex of each bridge
+    segs, prev = [], 0
+    for k in sorted(range(len(parts)), key=lambda k: (at[k], k)):
+        i, part, j = at[k], parts[k], best_j[k] - int(starts[k])
+        segs.append(main[prev:i + 1])
+        segs.append(part[j:])
+        segs.append(part[: j + 1])
+        prev = i
+    segs.append(main[prev:])
+    return np.concatenate(segs)
 
 
 class LabelWriter:
@@ -133,7 +156,8 @@ class LabelWriter:
                 continue
             merged = _merge_polygons(polys)
             norm = np.clip(merged / np.array([w, h], np.float64), 0.0, 1.0)
-            lines.append(f"{STEM_CLASS} " + " ".join(f"{v:.6f}" for v in norm.reshape(-1)))
+            flat = norm.reshape(-1).tolist()
+            lines.append(f"{STEM_CLASS} " + ("%.6f " * len(flat) % tuple(flat))[:-1])
             x0, y0, x1, y1 = lb.box_xyxy
             self._annotations.append({
                 "id": len(self._annotations) + 1,
@@ -141,7 +165,8 @@ class LabelWriter:
                 "category_id": 1,
                 "bbox": [x0, y0, x1 - x0, y1 - y0],
                 "area": int(lb.visible_px),
-                "segmentation": [[round(float(v), 2) for v in p.reshape(-1)] for p in polys],
+                # vertices are multiples of 1/4 px: exact at 2 decimals already
+                "segmentation": [p.reshape(-1).tolist() for p in polys],
                 "iscrowd": 0,
                 "tree_id": int(lb.tree_id),
                 "distance_m": round(float(lb.distance_m), 3),

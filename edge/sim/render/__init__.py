@@ -1,0 +1,1 @@
+"""Modules of the synthetic camera renderer; the public API is ``edge.sim.camera``."""
