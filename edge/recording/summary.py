@@ -6,11 +6,13 @@ works on files cut short, and says what was lost).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Channel, Schema
 
 from edge.recording.layout import ATTACHMENT_RIG
 from edge.recording.reader import Damage, RecordingReader
@@ -56,16 +58,7 @@ def inspect(path: str | Path) -> RecordingInfo:
                 t = message.log_time
                 info.start_ns = t if info.start_ns is None else min(info.start_ns, t)
                 info.end_ns = t if info.end_ns is None else max(info.end_ns, t)
-            for cid, channel in sorted(contents.channels.items()):
-                schema = contents.schemas.get(channel.schema_id)
-                info.channels.append(
-                    ChannelInfo(
-                        channel.topic,
-                        schema.name if schema else "",
-                        channel.message_encoding,
-                        counts.get(cid, 0),
-                    )
-                )
+            info.channels = _channels(contents.channels, contents.schemas, counts)
             info.damage = list(reader.damage)
         if contents.header is not None:
             info.library, info.profile = contents.header.library, contents.header.profile
@@ -78,6 +71,18 @@ def inspect(path: str | Path) -> RecordingInfo:
     return info
 
 
+def _channels(
+    channels: Mapping[int, Channel], schemas: Mapping[int, Schema], counts: Mapping[int, int]
+) -> list[ChannelInfo]:
+    """One ChannelInfo per channel, in channel-id order."""
+    out = []
+    for cid, channel in sorted(channels.items()):
+        schema = schemas.get(channel.schema_id)
+        name = schema.name if schema else ""
+        out.append(ChannelInfo(channel.topic, name, channel.message_encoding, counts.get(cid, 0)))
+    return out
+
+
 def _from_summary(info: RecordingInfo) -> bool:
     try:
         with open(info.path, "rb") as f:
@@ -86,16 +91,9 @@ def _from_summary(info: RecordingInfo) -> bool:
             if summary is None or summary.statistics is None:
                 return False
             stats = summary.statistics
-            for cid, channel in sorted(summary.channels.items()):
-                schema = summary.schemas.get(channel.schema_id)
-                info.channels.append(
-                    ChannelInfo(
-                        channel.topic,
-                        schema.name if schema else "",
-                        channel.message_encoding,
-                        stats.channel_message_counts.get(cid, 0),
-                    )
-                )
+            info.channels = _channels(
+                summary.channels, summary.schemas, stats.channel_message_counts
+            )
             if stats.message_count:
                 info.start_ns, info.end_ns = stats.message_start_time, stats.message_end_time
             for index in summary.attachment_indexes:
