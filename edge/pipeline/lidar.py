@@ -27,12 +27,18 @@ log = logging.getLogger(__name__)
 @dataclass(frozen=True)
 class LidarConfig:
     """``min_range_m`` keeps the vehicle's own body out; ``pose_wait_s`` is how long a scan may
-    wait for the pose to cover it before it is dropped (counted as ``no_pose``)."""
+    wait for the pose to cover it before it is dropped (counted as ``no_pose``).
+
+    ``window_scans`` sweeps are merged into one window only while the GNSS horizontal sigma is at
+    most ``merge_max_pose_sigma_m``: an RTK-fixed pose moves by millimetres between sweeps, but
+    an RTK-float or single fix drifts by centimetres within half a second, which would blur a
+    stem merged from several sweeps; such sweeps are measured one by one."""
 
     cut_angle_deg: float = 0.0
     min_range_m: float = 0.8
     max_range_m: float = 40.0
     window_scans: int = 5
+    merge_max_pose_sigma_m: float = 0.03
     pose_wait_s: float = 2.0
 
 
@@ -45,6 +51,7 @@ class Scan:
     sensor_xyz: np.ndarray
     t_first_ns: int
     t_last_ns: int
+    pose_sigma_m: float  # GNSS horizontal 1-sigma at the scan (m)
 
 
 @dataclass(frozen=True)
@@ -110,6 +117,12 @@ class LidarIntake:
             scan = self._scan(rotation)
             if scan is None:
                 continue
+            if scan.pose_sigma_m > self.config.merge_max_pose_sigma_m:
+                if self._scans:
+                    out.append(self._window())
+                self._scans.append(scan)
+                out.append(self._window())
+                continue
             self._scans.append(scan)
             if len(self._scans) >= self.config.window_scans:
                 out.append(self._window())
@@ -132,7 +145,9 @@ class LidarIntake:
         xyz, origin = xyz[valid], origin[valid]
         self.ground.add_scan(xyz)
         t = cloud.t_ns[valid]
-        return Scan(xyz, origin, int(t.min()), int(t.max()))
+        t_first, t_last = int(t.min()), int(t.max())
+        cov = self.track.at(np.array([(t_first + t_last) // 2])).cov_en[0]
+        return Scan(xyz, origin, t_first, t_last, float(np.sqrt(np.trace(cov) / 2)))
 
     def _window(self) -> Window:
         scans, self._scans = self._scans, []
