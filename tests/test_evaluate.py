@@ -156,10 +156,6 @@ def _write(path: Path, text: str) -> Path:
 
 
 def test_console_script_exit_status_2_on_bad_input(tmp_path):
-    from edge.cli import main as cli_main
-
-    if "evaluate" not in cli_main.COMMANDS:
-        pytest.skip("edge.cli.main does not list the 'evaluate' command yet (the lead wires it)")
     inventory = tmp_path / "inventory.csv"
     inventory.write_text("tree_id,lat\n1,2\n")
     truth = _write(tmp_path / "truth.csv", TRUTH)
