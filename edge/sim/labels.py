@@ -53,23 +53,32 @@ def mask_polygons(mask: np.ndarray, offset: tuple[int, int] = (0, 0),
     up = cv2.resize(m, (m.shape[1] * k, m.shape[0] * k), interpolation=cv2.INTER_NEAREST)
     up = cv2.copyMakeBorder(up, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0)
     contours, _ = cv2.findContours(up, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    polys: list[tuple[float, np.ndarray]] = []
+    if not contours:
+        return []
     shift = np.asarray(offset, np.float64) + (-1.0 + 0.5) / k
-    for c in contours:
-        c = cv2.approxPolyDP(c, k * epsilon_px, True)
-        # back to the original mask's pixel edges, in full-image coordinates (exact: the
-        # values are multiples of 1/4)
-        pts = c.reshape(-1, 2) * (1.0 / k) + shift
-        if pts.shape[0] < 3:
-            x0, y0 = pts.min(axis=0)
-            x1, y1 = pts.max(axis=0)
+    approx = [cv2.approxPolyDP(c, k * epsilon_px, True) for c in contours]
+    sizes = [a.shape[0] for a in approx]
+    # back to the original mask's pixel edges, in full-image coordinates (exact: the values
+    # are multiples of 1/4), all contours in one pass
+    allp = np.concatenate(approx).reshape(-1, 2) * (1.0 / k) + shift
+    # areas by the shoelace formula, all contours at once (exact on multiples of 1/4 px)
+    n_pts = np.asarray(sizes)
+    starts = np.cumsum(n_pts) - n_pts
+    nxt = np.arange(1, allp.shape[0] + 1)
+    nxt[starts + n_pts - 1] = starts
+    x, y = allp[:, 0], allp[:, 1]
+    areas = np.abs(np.add.reduceat(x * y[nxt] - x[nxt] * y, starts)) * 0.5
+    polys: list[tuple[float, int, np.ndarray]] = []
+    for i, (n, a0, area) in enumerate(zip(sizes, starts.tolist(), areas.tolist(), strict=True)):
+        pts = allp[a0:a0 + n]
+        if n < 3:
+            (x0, y0), (x1, y1) = (pts[0].tolist(), pts[-1].tolist())
+            x0, x1, y0, y1 = min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1)
             pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
             area = (x1 - x0) * (y1 - y0)
-        else:
-            area = abs(cv2.contourArea(c)) / (k * k)
-        polys.append((area, pts))
-    polys.sort(key=lambda p: -p[0])
-    return [p for _, p in polys]
+        polys.append((-area, i, pts))
+    polys.sort(key=lambda p: (p[0], p[1]))
+    return [p for _, _, p in polys]
 
 
 def _merge_polygons(polys: list[np.ndarray]) -> np.ndarray:
@@ -82,8 +91,11 @@ def _merge_polygons(polys: list[np.ndarray]) -> np.ndarray:
     parts = polys[1:]
     sizes = np.array([p.shape[0] for p in parts])
     allp = np.concatenate(parts)
-    diff = main[:, None, :] - allp[None, :, :]
-    d = np.einsum("ijk,ijk->ij", diff, diff)                  # squared distances (M, N)
+    # squared distances (M, N) as |a|^2 + |b|^2 - 2 a.b: exact, as the vertices are
+    # multiples of 1/4 px well inside float64's integer range
+    d = main @ (-2.0 * allp.T)
+    d += np.einsum("ij,ij->i", main, main)[:, None]
+    d += np.einsum("ij,ij->i", allp, allp)[None, :]
     col_min = d.min(axis=0)
     col_arg = d.argmin(axis=0)
     starts = np.cumsum(sizes) - sizes

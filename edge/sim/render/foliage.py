@@ -145,6 +145,13 @@ class FoliageMixin:
         hh, wh = fb.depth.shape
         fog = np.exp(-st.haze * dist[idx])
         air = self._haze_colour(self._fol_c[idx, 2] - self._z_ref) * (1.0 - fog[:, None])
+        # per clump, as affine maps of the sprite's (light, coverage, offset) texels:
+        # colour = light x clump colour x fog + air light; depth = distance - rh x offset
+        maps = np.zeros((idx.size, 4, 4), np.float32)
+        maps[:, :3, 0] = self._fol_col[idx] * fog[:, None]
+        maps[:, :3, 3] = air
+        maps[:, 3, 2] = -rh[idx]
+        maps[:, 3, 3] = dist[idx]
         for j in np.argsort(-dist[idx]):                               # far to near
             if not ok[j] or ru[j] < 0.5 or rvp[j] < 0.5:
                 continue
@@ -157,17 +164,15 @@ class FoliageMixin:
                              interpolation=cv2.INTER_LINEAR)
             sx0, sy0 = max(0, -x0), max(0, -y0)
             cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, wh), min(y1, hh)
-            spr = spr[sy0:sy0 + cy1 - cy0, sx0:sx0 + cx1 - cx0]
-            light, cover, off = cv2.split(spr)
-            t = off * np.float32(-rh[i])
-            t += np.float32(dist[i])
+            if sx0 or sy0 or cx1 - cx0 < x1 - x0 or cy1 - cy0 < y1 - y0:
+                spr = np.ascontiguousarray(spr[sy0:sy0 + cy1 - cy0, sx0:sx0 + cx1 - cx0])
+            mj = maps[j]
+            t = cv2.transform(spr, mj[3:])
             dsub = fb.depth[cy0:cy1, cx0:cx1]
-            win = (cover > 0.0) & (t < dsub)
+            win = (spr[..., 1] > 0.0) & (t < dsub)
             if not win.any():
                 continue
-            # colour = light x clump colour x fog + air light, as one affine cv2.transform
-            m = np.concatenate([(self._fol_col[i] * fog[j])[:, None], air[j][:, None]], axis=1)
-            col = cv2.transform(light[..., None], m.astype(np.float32))
+            col = cv2.transform(spr, mj[:3])
             win8 = win.view(np.uint8)
             cv2.copyTo(col, win8, fb.colour[cy0:cy1, cx0:cx1])       # in place, masked
             cv2.copyTo(t, win8, dsub)

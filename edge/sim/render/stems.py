@@ -199,7 +199,7 @@ class StemsMixin:
         wp = w - wu[:, None] * u                          # camera offset across each axis
         c0 = np.einsum("ij,ij->i", wp, wp)
         t_lo = np.maximum(np.sqrt(c0) - self._st_rb[ids], 0.0)   # no hit is nearer than this
-        u32, wp32 = u.astype(np.float32), wp.astype(np.float32)
+        u32, wp32 = u.astype(np.float32), wp.astype(np.float32)     # C-contiguous (K, 3)
         ex = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
         rec: list[tuple[np.ndarray, ...]] = []
         for k, (i, flat, r_pix, _) in enumerate(parts):        # near to far: nearer stems
@@ -245,11 +245,22 @@ class StemsMixin:
             return np.zeros(0, np.int64)
         out, t_hit, hgt, du, ry, ph = (np.concatenate(x) for x in zip(*rec, strict=True))
         final = depth[out] == t_hit                          # not hidden by a nearer stem
-        out, t_hit, hgt, du, ry, ph = (x[final] for x in (out, t_hit, hgt, du, ry, ph))
+        if not final.all():
+            keep = np.flatnonzero(final)
+            ry = _take_rows(ry, keep)
+            out, t_hit, hgt, du, ph = (x[keep] for x in (out, t_hit, hgt, du, ph))
         dd = _xf(ry, rot)
-        q = wp32[ph] + t_hit[:, None] * (dd - du[:, None] * u32[ph])
+        u_ph = _take_rows(u32, ph)                           # row gathers (see _rows_view)
+        q = u_ph
+        q *= -du[:, None]
+        q += dd
+        q *= t_hit[:, None]
+        q += _take_rows(wp32, ph)
         theta = np.arctan2(q[:, 1], q[:, 0])
-        nrm = q / (np.linalg.norm(q, axis=1, keepdims=True) + 1e-9)
+        inv = np.sqrt(np.einsum("ij,ij->i", q, q))
+        inv += np.float32(1e-9)
+        np.divide(np.float32(1.0), inv, out=inv)
+        nrm = q * inv[:, None]
         col = self._bark_colours(ids[ph], ph, theta, hgt, t_hit)
         p = o.astype(np.float32) + t_hit[:, None] * dd
         col *= self._light(p, nrm, dd, ground=False)[:, None]
@@ -268,11 +279,12 @@ class StemsMixin:
         f = np.minimum(h * np.float32(1.0 / rt._FINE_H),
                        h * np.float32(1.0 / rt._COARSE_H)
                        + np.float32(self._rt_nfine - rt._FINE_TOP / rt._COARSE_H))
-        f = np.clip(f, 0.0, rows - 1.001).astype(np.float32, copy=False)
+        f = np.minimum(f, rows - np.float32(1.001)).astype(np.float32, copy=False)  # f >= 0
         i0 = f.astype(np.int32)
         w = f - i0
         it = ((theta + np.float32(math.pi)) * np.float32(n / (2 * math.pi))).astype(np.int32)
-        np.clip(it, 0, n - 1, out=it)
+        np.minimum(it, n - 1, out=it)
+        np.maximum(it, 0, out=it)
         k = i0 * n
         k += it
         k += off
@@ -298,7 +310,8 @@ class StemsMixin:
         footprint = mean_t / self.calib.fx / texel_m
         level = np.clip(np.rint(np.log2(np.maximum(footprint, 1e-3)) * 0.8), 0, 2).astype(np.int32)
         base = (self._st_species[sid] * 3 + level[part]) * (th * tw)
-        col = _take_rows(self._bark_all, base + cv * tw + cu) * self._st_tint[sid]
+        col = _take_rows(self._bark_all, base + cv * tw + cu)
+        col *= _take_rows(self._st_tint, sid)
         height = self._st_height[sid]
         k = np.flatnonzero((self._st_species[sid] == _SPECIES.index("pine"))
                            & (hgt > 0.45 * height))  # thin, orange-red flaky bark up the stem

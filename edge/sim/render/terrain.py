@@ -59,9 +59,14 @@ class TerrainMixin:
         nn = n0 + res * np.arange(math.ceil((n1 - n0) / res) + 1)
         eg, ng = np.meshgrid(ee, nn)
         ter = self.scene.terrain
-        hgt = np.asarray(ter.height(eg, ng), np.float64)
-        nrm = np.asarray(ter.normal(eg, ng), np.float64)
-        raster = np.stack([hgt, -nrm[..., 0] / nrm[..., 2], -nrm[..., 1] / nrm[..., 2]], axis=-1)
+        if hasattr(ter, "height_and_gradient"):                 # one pass over the sums
+            raster = np.stack([np.asarray(a, np.float64)
+                               for a in ter.height_and_gradient(eg, ng)], axis=-1)
+        else:
+            hgt = np.asarray(ter.height(eg, ng), np.float64)
+            nrm = np.asarray(ter.normal(eg, ng), np.float64)
+            raster = np.stack([hgt, -nrm[..., 0] / nrm[..., 2], -nrm[..., 1] / nrm[..., 2]],
+                              axis=-1)
         self._ter_raster = np.ascontiguousarray(raster.astype(np.float32))
         self._max_slope = float(np.hypot(raster[..., 1], raster[..., 2]).max()) + 0.02
         self._z_max = float(raster[..., 0].max()) + 0.1

@@ -112,28 +112,41 @@ def _ground_texture(rng: np.random.Generator, style: RenderStyle) -> np.ndarray:
     patch = cv2.resize(_fbm(rng, low, 8.0, octaves=5), shape, interpolation=cv2.INTER_CUBIC)
     patch2 = cv2.resize(_fbm(rng, low, 10.0, octaves=4), shape, interpolation=cv2.INTER_CUBIC)
     fine = _fft_noise(rng, shape, 1.0, 1.0)
-    # litter: overlapping leaves ~4-6 cm in several browns over dark humus
-    tex = np.empty((n, n, 3), np.float32)
-    tex[:] = _rgb(0.22, 0.18, 0.13)
+    # litter: overlapping leaves ~4-6 cm in several browns over dark humus (a palette index
+    # per texel, later leaves over earlier ones; leaves shaded by the fine noise)
     palette = [(0.42, 0.32, 0.22), (0.33, 0.25, 0.17), (0.50, 0.40, 0.27), (0.38, 0.34, 0.28),
                (0.28, 0.21, 0.15)]
-    for col in palette:
+    lut = np.empty((len(palette) + 1, 3), np.float32)
+    lut[0] = _rgb(0.22, 0.18, 0.13)
+    idx = np.zeros(shape, np.uint8)
+    for k, col in enumerate(palette, start=1):
         blob = _fft_noise(rng, shape, 3.5, 3.5)
-        mask = (blob > 1.0)[..., None]
-        shade = 1.0 + 0.12 * fine[..., None]
-        tex = np.where(mask, _rgb(*col) * np.float32(rng.uniform(0.9, 1.1)) * shade, tex)
-    tex *= (1.0 + 0.10 * fine)[..., None]
+        idx[blob > 1.0] = k
+        lut[k] = _rgb(*col) * np.float32(rng.uniform(0.9, 1.1))
+    gain = np.float32(1.0) + np.float32(0.10) * fine
+    gain *= np.where(idx > 0, np.float32(1.0) + np.float32(0.12) * fine, np.float32(1.0))
+    tex = lut[idx]
+    tex *= gain[..., None]
     moss_n = _fft_noise(rng, shape, 1.5, 1.5)
-    moss = _rgb(0.24, 0.33, 0.12) * (1.0 + 0.35 * moss_n[..., None])
     blade = _fft_noise(rng, shape, 2.2, 0.9) + 0.7 * _fft_noise(rng, shape, 0.9, 2.0)
-    grass = _rgb(0.36, 0.41, 0.20) * (1.0 + 0.25 * blade[..., None])
-    grass = np.where((blade > 1.2)[..., None], grass * _rgb(1.2, 1.15, 0.95), grass)
     q_moss = np.quantile(patch, 1.0 - w_moss) if w_moss > 0.01 else np.inf
     q_grass = np.quantile(patch2, 1.0 - w_grass) if w_grass > 0.01 else np.inf
-    a_moss = np.clip((patch - q_moss) * 4.0 + 0.5 + 0.3 * moss_n, 0.0, 1.0)[..., None]
-    a_grass = np.clip((patch2 - q_grass) * 4.0 + 0.5 + 0.3 * blade, 0.0, 1.0)[..., None]
-    tex = tex * (1.0 - a_moss) + moss * a_moss
-    tex = tex * (1.0 - a_grass) + grass * a_grass
+    a_moss = np.clip((patch - np.float32(q_moss)) * np.float32(4.0) + np.float32(0.5)
+                     + np.float32(0.3) * moss_n, 0.0, 1.0)
+    a_grass = np.clip((patch2 - np.float32(q_grass)) * np.float32(4.0) + np.float32(0.5)
+                      + np.float32(0.3) * blade, 0.0, 1.0)
+    # tex = tex * (1 - a) + colour * a, per layer, with the colours' own noise
+    moss_v = (np.float32(1.0) + np.float32(0.35) * moss_n) * a_moss
+    blade_k = np.float32(1.0) + np.float32(0.25) * blade
+    bright = blade > 1.2
+    keep = (np.float32(1.0) - a_moss)[..., None]
+    tex *= keep
+    tex += moss_v[..., None] * _rgb(0.24, 0.33, 0.12)
+    tex *= (np.float32(1.0) - a_grass)[..., None]
+    gv = blade_k * a_grass
+    grass = gv[..., None] * _rgb(0.36, 0.41, 0.20)
+    grass[bright] *= _rgb(1.2, 1.15, 0.95)
+    tex += grass
     img = np.ascontiguousarray(np.clip(tex * 255.0, 0, 255).astype(np.uint8))
     # needles and twigs (drawn with wrap-around so the tile stays periodic)
     n_lines = int(1500 + 2500 * style.clutter)
