@@ -13,7 +13,7 @@ frame always wins and a slow sink never stalls the camera. One host thread drain
 Stamps: depthai stamps a frame with the end of its exposure on the host-synchronised steady clock
 (``dai.Clock.now()``, CLOCK_MONOTONIC on Linux); ``sensor_ns`` is the middle of the exposure
 (``timestamp - exposure / 2``) moved to UTC by an offset to ``time.time_ns()`` measured at start
-and re-measured every ``OFFSET_REFRESH_NS`` (``SteadyToUtc``). ``host_ns`` is ``time.time_ns()``
+and re-measured every second (``drivers.oak_clock.SteadyToUtc``). ``host_ns`` is ``time.time_ns()``
 when the host thread dequeued the frame.
 
 Calibration: at start, ``calibration_from_handler`` on the device's EEPROM calibration for the
@@ -34,7 +34,6 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Callable
 from types import ModuleType
 from typing import Any
 
@@ -43,6 +42,11 @@ from drivers.oak_calibration import (
     OakCalibrationError,
     calibration_from_handler,
     calibration_from_transformation,
+)
+from drivers.oak_clock import (
+    SteadyToUtc,
+    exposure_middle_ns,
+    timedelta_ns,
 )
 
 __all__ = [
@@ -55,8 +59,10 @@ __all__ = [
     "SteadyToUtc",
     "calibration_from_handler",
     "camera_frame_from_encoded",
+    "exposure_middle_ns",
     "import_depthai",
     "open_oak_or_none",
+    "timedelta_ns",
 ]
 
 log = logging.getLogger(__name__)
@@ -65,7 +71,6 @@ NO_DEVICE = "no OAK camera found"
 NO_DEPTHAI = "depthai not installed (pip install 'edge[oak]')"
 LIDAR_ONLY = "continuing LiDAR-only"
 
-OFFSET_REFRESH_NS = 1_000_000_000
 """How often (ns) the steady-clock to UTC offset is re-measured while frames flow."""
 
 QUEUE_POLL = datetime.timedelta(milliseconds=200)
@@ -104,68 +109,6 @@ def import_depthai() -> ModuleType:
             missing_depthai=True,
         )
     return dai
-
-
-def timedelta_ns(value: datetime.timedelta) -> int:
-    """A depthai duration or steady-clock time point (``datetime.timedelta``, microsecond
-    resolution) as int nanoseconds, exactly."""
-    return (value.days * 86_400 + value.seconds) * 1_000_000_000 + value.microseconds * 1_000
-
-
-class SteadyToUtc:
-    """Maps depthai's host-synchronised steady-clock stamps (ns) to UTC ns since the epoch.
-
-    ``offset_ns = wall - steady``, sampled ``samples`` times with the steady clock read on both
-    sides of the wall clock; the sample with the shortest bracket wins, so the offset's error is
-    at most half that bracket (microseconds). ``steady_now_ns`` is ``dai.Clock.now()`` in ns
-    (live) or any monotonic clock (tests)."""
-
-    def __init__(
-        self,
-        steady_now_ns: Callable[[], int],
-        wall_now_ns: Callable[[], int] = time.time_ns,
-        *,
-        samples: int = 5,
-    ) -> None:
-        if samples < 1:
-            raise ValueError(f"samples must be >= 1, got {samples}")
-        self._steady = steady_now_ns
-        self._wall = wall_now_ns
-        self._samples = samples
-        self.offset_ns = 0
-        self.bracket_ns = 0
-        self.measured_at_ns = 0
-        self.measure()
-
-    def measure(self) -> int:
-        """Re-measure the offset; returns it (ns)."""
-        best: tuple[int, int] | None = None
-        for _ in range(self._samples):
-            before = self._steady()
-            wall = self._wall()
-            after = self._steady()
-            bracket = after - before
-            if best is None or bracket < best[0]:
-                best = (bracket, wall - (before + after) // 2)
-        assert best is not None
-        self.bracket_ns, self.offset_ns = best
-        self.measured_at_ns = self._steady()
-        return self.offset_ns
-
-    def refresh_if_older(self, age_ns: int = OFFSET_REFRESH_NS) -> None:
-        """Re-measure when the last measurement is older than ``age_ns`` (follows NTP slew)."""
-        if self._steady() - self.measured_at_ns >= age_ns:
-            self.measure()
-
-    def to_utc_ns(self, steady_ns: int) -> int:
-        """The UTC time (ns since the epoch) of a steady-clock time (ns)."""
-        return int(steady_ns) + self.offset_ns
-
-
-def exposure_middle_ns(timestamp: datetime.timedelta, exposure: datetime.timedelta) -> int:
-    """Steady-clock ns of the middle of the exposure of a frame stamped (by depthai) at the end of
-    its exposure."""
-    return timedelta_ns(timestamp) - timedelta_ns(exposure) // 2
 
 
 def camera_frame_from_encoded(
