@@ -9,11 +9,15 @@ Frames: site ENU metres; DBH in cm; every sigma is 1-sigma.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 
 import numpy as np
 
 from edge.measure import uncertainty as unc
+from edge.measure.candidates import (
+    circle_candidate,
+    extreme_candidate,
+    group_medians,
+)
 from edge.measure.circle import (
     CircleFit,
     circle_residuals,
@@ -24,7 +28,6 @@ from edge.measure.config import MeasureConfig
 from edge.measure.correction import IDENTITY, Corrector
 from edge.measure.errors import MeasureError
 from edge.measure.extreme import (
-    ExtremeEstimate,
     edge_geometry,
     edge_offset_moments,
     extreme_points_diameter,
@@ -47,23 +50,6 @@ from edge.measure.types import Rejection, StemObservation, StemPoints
 __all__ = ["MeasureConfig", "measure_stem"]
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class _Candidate:
-    """One DBH candidate: value (cm), centre (EN m) and its per-stage parts."""
-
-    name: str
-    dbh_cm: float
-    centre: np.ndarray
-    var_lidar: float  # cm^2
-    var_fit: float  # cm^2
-    var_edge: float  # cm^2, the footprint widening common to a silhouette side (shared by all
-    #   circle-kind candidates: the same physical edges)
-    kind: str  # "circle" | "extreme": which shape-error model applies
-    excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
-    cov_lidar: np.ndarray  # m^2 (including the common edge part)
-    cov_fit: np.ndarray  # m^2
 
 
 def _validate(points: StemPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -95,38 +81,6 @@ def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
         max_fits=max_fits,
     )
     return fit
-
-
-def _group_medians(labels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(unique labels, median of values per label), vectorised (np.median per group)."""
-    order = np.lexsort((values, labels))
-    lab, val = labels[order], values[order]
-    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
-    counts = np.diff(np.concatenate([starts, [len(lab)]]))
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    return lab[starts], 0.5 * (val[lo] + val[hi])
-
-
-def _circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> _Candidate:
-    dbh = 200.0 * fit.radius
-    var_lidar = 4e4 * fit.cov_nominal[2, 2]
-    # the errors-in-variables bias of a geometric fit with noise along the rays, of order
-    # sigma^2 / R in radius (second order, not removed by the fit), counted as uncertainty
-    eiv = range_sigma_m**2 / max(fit.radius, 0.02)
-    var_fit = max(0.0, 4e4 * fit.cov[2, 2] - var_lidar) + 4e4 * eiv**2
-    excess = unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m, fit.weights.sum() - 3)
-    cov_lidar = fit.cov_nominal[:2, :2]
-    return _Candidate(name, dbh, fit.centre.copy(), var_lidar, var_fit,
-                      4e4 * fit.cov_common[2, 2], "circle", excess / max(fit.radius, 1e-3),
-                      cov_lidar + fit.cov_common[:2, :2], unc.psd(fit.cov[:2, :2] - cov_lidar))
-
-
-def _extreme_candidate(ext: ExtremeEstimate) -> _Candidate:
-    return _Candidate(
-        "extreme", 200.0 * ext.radius_m, ext.centre_en, 4e4 * ext.var_radius, 0.0, 0.0,
-        "extreme", 0.0, ext.cov_centre, np.zeros((2, 2)),
-    )
 
 
 def measure_stem(
@@ -219,7 +173,7 @@ def measure_stem(
     ):
         if reason is not None:
             return Rejection(reason, f"circle r={fit.radius:.3f} m, arc {arc:.0f} deg")
-    candidates = [_circle_candidate("circle", fit, points.range_sigma_m)]
+    candidates = [circle_candidate("circle", fit, points.range_sigma_m)]
 
     # --- neighbouring slices: agreement gate and the "slices" candidate ------------------------
     sl_range = (height >= cfg.slice_low_m) & (height < cfg.slice_high_m)
@@ -250,7 +204,7 @@ def measure_stem(
                      init=start, offsets=off_all[outside], extra=ext_all[outside],
                      groups=grp_all[outside], max_fits=1)
             if 0.5 * cfg.min_dbh_cm < 200 * f.radius < 2 * cfg.max_dbh_cm:
-                candidates.append(_circle_candidate("slices", f, points.range_sigma_m))
+                candidates.append(circle_candidate("slices", f, points.range_sigma_m))
         except MeasureError:
             pass
 
@@ -258,7 +212,7 @@ def measure_stem(
     # whole rings whose median height is in the slice range (a ring's sides lie higher or lower
     # than its front, so cutting by height would narrow its silhouette)
     ring_pts = near_fit.copy()
-    ids, med_h = _group_medians(rings, height)
+    ids, med_h = group_medians(rings, height)
     ok_ids = ids[(med_h >= cfg.slice_low_m) & (med_h < cfg.slice_high_m)]
     ring_pts &= np.isin(rings, ok_ids)
     try:
@@ -270,7 +224,7 @@ def measure_stem(
             occluder_xy=xy_all[in_range & ~own],
             n_sweeps=len(np.unique(sweep[ring_pts])),
         )
-        candidates.append(_extreme_candidate(ext))
+        candidates.append(extreme_candidate(ext))
     except MeasureError:
         ext = None
 

@@ -1,0 +1,81 @@
+"""The DBH candidates that measure_stem reconciles (circle fit, slices, extreme points), each
+with its per-stage variance parts, and a small vectorised helper.
+
+Units: DBH in cm (variances cm^2), centres in site EN metres (covariances m^2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from edge.measure import uncertainty as unc
+from edge.measure.circle import CircleFit
+from edge.measure.extreme import ExtremeEstimate
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One DBH candidate: value (cm), centre (EN m) and its per-stage parts."""
+
+    name: str
+    dbh_cm: float
+    centre: np.ndarray
+    var_lidar: float  # cm^2
+    var_fit: float  # cm^2
+    var_edge: float  # cm^2, the footprint widening common to a silhouette side (shared by all
+    #   circle-kind candidates: the same physical edges)
+    kind: str  # "circle" | "extreme": which shape-error model applies
+    excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
+    cov_lidar: np.ndarray  # m^2 (including the common edge part)
+    cov_fit: np.ndarray  # m^2
+
+
+def group_medians(labels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique labels, median of values per label), vectorised (np.median per group)."""
+    order = np.lexsort((values, labels))
+    lab, val = labels[order], values[order]
+    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    counts = np.diff(np.concatenate([starts, [len(lab)]]))
+    lo = starts + (counts - 1) // 2
+    hi = starts + counts // 2
+    return lab[starts], 0.5 * (val[lo] + val[hi])
+
+
+def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candidate:
+    dbh = 200.0 * fit.radius
+    var_lidar = 4e4 * fit.cov_nominal[2, 2]
+    # the errors-in-variables bias of a geometric fit with noise along the rays, of order
+    # sigma^2 / R in radius (second order, not removed by the fit), counted as uncertainty
+    eiv = range_sigma_m**2 / max(fit.radius, 0.02)
+    var_fit = max(0.0, 4e4 * fit.cov[2, 2] - var_lidar) + 4e4 * eiv**2
+    excess = unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m, fit.weights.sum() - 3)
+    cov_lidar = fit.cov_nominal[:2, :2]
+    return Candidate(
+        name,
+        dbh,
+        fit.centre.copy(),
+        var_lidar,
+        var_fit,
+        4e4 * fit.cov_common[2, 2],
+        "circle",
+        excess / max(fit.radius, 1e-3),
+        cov_lidar + fit.cov_common[:2, :2],
+        unc.psd(fit.cov[:2, :2] - cov_lidar),
+    )
+
+
+def extreme_candidate(ext: ExtremeEstimate) -> Candidate:
+    return Candidate(
+        "extreme",
+        200.0 * ext.radius_m,
+        ext.centre_en,
+        4e4 * ext.var_radius,
+        0.0,
+        0.0,
+        "extreme",
+        0.0,
+        ext.cov_centre,
+        np.zeros((2, 2)),
+    )
