@@ -426,3 +426,34 @@ def bench() -> None:
 
 if __name__ == "__main__":
     bench()
+
+
+def _cycle(second: int, heading: float) -> list[bytes]:
+    t = f"1200{second:02d}.00"
+    return [
+        format_sentence(f"GPGGA,{t},4404.12,N,12118.84,W,4,12,0.7,10.0,M,2.0,M,1.0,0001"),
+        format_sentence(f"GPGST,{t},0.01,0.02,0.01,10.0,0.015,0.012,0.03"),
+        format_sentence(f"GPRMC,{t},A,4404.12,N,12118.84,W,1.0,45.0,010124,,,R"),
+        format_sentence(f"GPHDT,{heading},T"),
+    ]
+
+
+def test_epoch_completes_on_the_last_sentence_of_a_repeated_cycle() -> None:
+    cycles = [_cycle(s, 90.0 + s) for s in range(3)]
+    epochs = GnssEpochs()
+    out: list[list] = []
+    for cycle in cycles:
+        for msg in read_nmea_log(b"".join(cycle)):
+            out.append(epochs.push(parse(msg.sentence), msg.sensor_ns))
+    # the first epoch is complete only when the second starts (its cycle is not known yet);
+    # the second and third as soon as their HDT (the cycle's last kind) arrives
+    emitted_at = [i for i, done in enumerate(out) if done]
+    assert emitted_at == [4, 7, 11]
+    # a repeat of the completed epoch's sentence is counted, not used
+    assert epochs.push(parse(cycles[2][1]), 0) == []
+    assert epochs.counters["after_complete"] == 1
+    assert epochs.flush() == []
+    early = [s for done in out for s in done]
+    batch = list(track_rows(read_nmea_log(b"".join(b"".join(c) for c in cycles))))
+    assert early == batch
+    assert [s.heading_deg for s in early] == [90.0, 91.0, 92.0]

@@ -100,10 +100,14 @@ TrackRow = GnssSolution
 
 
 class _Epoch:
-    __slots__ = ("gga", "gga_ns", "gsa", "gst", "hdt", "rmc", "ths", "tod", "vtg")
+    __slots__ = (
+        "emitted", "gga", "gga_ns", "gsa", "gst", "hdt", "kinds", "rmc", "ths", "tod", "vtg",
+    )  # fmt: skip
 
     def __init__(self, tod: int | None) -> None:
         self.tod = tod
+        self.kinds: set[str] = set()
+        self.emitted = False
         self.gga: Gga | None = None
         self.gga_ns = 0
         self.gst: Gst | None = None
@@ -119,14 +123,19 @@ class GnssEpochs:
 
     An epoch is the set of timed sentences (GGA, RMC, GST, ZDA) with one time of day, plus the
     untimed ones (HDT, THS, VTG, GSA) that arrive between its first timed sentence and the next
-    epoch's. An epoch is complete when a sentence of another time arrives (or at ``flush``).
-    ``counters``: ``solutions``, ``no_fix`` (GGA quality 0 or no position), ``duplicate_gga``.
+    epoch's. An epoch is complete when a sentence of another time arrives (or at ``flush``), or
+    as soon as it holds every kind of sentence the previous complete epoch held: a receiver
+    repeats its cycle, so the live pose does not wait a whole GNSS period for the next epoch.
+    A sentence that arrives after its epoch was completed that way is counted
+    (``after_complete``) and not used. ``counters``: ``solutions``, ``no_fix`` (GGA quality 0 or
+    no position), ``duplicate_gga``, ``after_complete``.
     """
 
     def __init__(self, uere_m: Mapping[FixQuality, float] = DEFAULT_UERE_M) -> None:
         self.uere_m = uere_m
         self.counters: Counter[str] = Counter()
         self._epoch: _Epoch | None = None
+        self._cycle: frozenset[str] = frozenset()  # the kinds of the last complete epoch
 
     def push(self, record: NmeaRecord | None, sensor_ns: int) -> list[GnssSolution]:
         """Add one record (with its sentence's ``sensor_ns``); solutions completed by it."""
@@ -148,6 +157,10 @@ class GnssEpochs:
         elif epoch is None:
             epoch = self._epoch = _Epoch(None)
         assert epoch is not None
+        if epoch.emitted:
+            self.counters["after_complete"] += 1
+            return done
+        epoch.kinds.add(type(record).__name__)
         if isinstance(record, Gga):
             if epoch.gga is None:
                 epoch.gga, epoch.gga_ns = record, sensor_ns
@@ -165,13 +178,22 @@ class GnssEpochs:
             epoch.vtg = record
         elif isinstance(record, Gsa):
             epoch.gsa = record
+        if epoch.gga is not None and self._cycle and epoch.kinds >= self._cycle:
+            done += self._complete(epoch)
+            epoch.emitted = True
         return done
 
     def flush(self) -> list[GnssSolution]:
         """Complete the open epoch."""
         epoch, self._epoch = self._epoch, None
-        if epoch is None or epoch.gga is None:
+        if epoch is None or epoch.emitted:
             return []
+        return self._complete(epoch)
+
+    def _complete(self, epoch: _Epoch) -> list[GnssSolution]:
+        if epoch.gga is None:
+            return []
+        self._cycle = frozenset(epoch.kinds)
         solution = self._solve(epoch)
         if solution is None:
             self.counters["no_fix"] += 1
