@@ -111,6 +111,13 @@ class Recorder:
                 self._sequence = (self._sequence + 1) & 0xFFFFFFFF
             self.messages_written += 1
 
+    @property
+    def bytes_written(self) -> int:
+        """Bytes handed to the file so far (whole chunks; the open chunk is not counted): what a
+        size-based rotation (the daemon's) compares with its limit."""
+        with self._lock:
+            return self._file.tell() if not self._closed else self.path.stat().st_size
+
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS now (the daemon calls this when its streams
         go quiet, so idle periods lose nothing)."""

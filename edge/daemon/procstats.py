@@ -1,0 +1,69 @@
+"""This process's CPU use and memory, from ``os.times`` and ``/proc/self/status`` (Linux)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+
+def memory_kib() -> dict[str, int]:
+    """``rss_kib`` (VmRSS) and ``peak_rss_kib`` (VmHWM) of this process; empty off Linux."""
+    out: dict[str, int] = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    out["rss_kib"] = int(line.split()[1])
+                elif line.startswith("VmHWM:"):
+                    out["peak_rss_kib"] = int(line.split()[1])
+    except (OSError, ValueError, IndexError):
+        return {}
+    return out
+
+
+class CpuMeter:
+    """CPU use (user + system, all threads) between calls, in % of one core."""
+
+    def __init__(self) -> None:
+        self._last = self._sample()
+
+    @staticmethod
+    def _sample() -> tuple[float, float]:
+        t = os.times()
+        return t.user + t.system, time.monotonic()
+
+    def percent(self) -> float:
+        cpu, wall = self._sample()
+        last_cpu, last_wall = self._last
+        self._last = (cpu, wall)
+        return 100.0 * (cpu - last_cpu) / max(wall - last_wall, 1e-9)
+
+    @staticmethod
+    def total_s() -> float:
+        t = os.times()
+        return t.user + t.system
+
+
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) per live Python thread, by thread name, from
+    ``/proc/self/task/<tid>/stat``; other native threads (zenoh, onnxruntime) are summed under
+    ``"native"``. Empty off Linux."""
+    import threading
+
+    names = {t.native_id: t.name for t in threading.enumerate() if t.native_id is not None}
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        seconds = (int(fields[11]) + int(fields[12])) / tick  # utime, stime (fields 14, 15)
+        name = names.get(int(tid), "native")
+        out[name] = round(out.get(name, 0.0) + seconds, 2)
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
