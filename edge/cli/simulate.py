@@ -37,7 +37,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=60.0, help="duration of the drive (s)")
     p.add_argument("--trees", type=int, default=DEFAULT_N_TREES,
                    help=f"trees in the 60 x 40 m plot (default {DEFAULT_N_TREES})")
-    p.add_argument("--lane", type=int, default=0, help="lane (strip road) to drive: 0 or 1")
+    p.add_argument("--lane", type=int, default=0,
+                   help="lane (strip road) to drive: 0 .. lanes-1")
+    p.add_argument("--lanes", type=int, default=2,
+                   help="strip roads in the plot (default 2; the forest depends on it, so give "
+                        "every unit of one plot the same value)")
     p.add_argument("--gnss", choices=sorted(GNSS_MODES), default="rtk-fixed",
                    help="GNSS fix type and error model (default rtk-fixed)")
     p.add_argument("--camera", type=_on_off, default=True, metavar="on|off",
@@ -92,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
         seconds=args.seconds,
         n_trees=args.trees,
         lane=args.lane,
+        n_lanes=args.lanes,
         gnss_mode=args.gnss,
         camera=args.camera,
         fps=args.fps,
