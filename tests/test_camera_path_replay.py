@@ -1,0 +1,126 @@
+"""The camera path end to end: a simulated camera-on recording through ``edge replay --camera
+on``, with the committed ONNX stem detector and with the simulator's labels played back as a
+recorded stream of detections."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.messages import CameraFrame
+from edge.cli.main import main
+from edge.errors import InputError
+from edge.outputs.evaluate import common_plane, read_truth
+from edge.outputs.inventory import read_inventory
+from edge.perception.detection import Detection
+from edge.pipeline.camera import DEFAULT_MODEL, REPO_ROOT, decode_frame
+from edge.pipeline.run import rig_of, run_replay
+from edge.recording.replay import iter_raw
+from edge.sim.run import SimConfig, simulate
+
+MODEL = REPO_ROOT / DEFAULT_MODEL
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("camsim")
+    simulate(out, SimConfig(seed=11, seconds=10.0, camera=True))
+    return out
+
+
+class LabelDetections:
+    """The simulator's per-frame labels (labels/coco.json) as a recorded stream of detections:
+    each decoded image is recognised by its content and answered with its frame's labelled
+    boxes (score 1)."""
+
+    def __init__(self, sim_dir: Path) -> None:
+        coco = json.loads((sim_dir / "labels" / "coco.json").read_text())
+        by_image: dict[int, list[Detection]] = {}
+        for a in coco["annotations"]:
+            x, y, w, h = a["bbox"]
+            by_image.setdefault(a["image_id"], []).append(Detection((x, y, x + w, y + h), 1.0))
+        by_t = {im["t_ns"]: by_image.get(im["id"], []) for im in coco["images"]}
+        self.by_image: dict[str, list[Detection]] = {}
+        for msg in iter_raw(sim_dir / "recording.mcap"):
+            if isinstance(msg, CameraFrame):
+                self.by_image[self.key(decode_frame(msg, 1))] = by_t[msg.sensor_ns]
+        self.unknown = 0
+
+    @staticmethod
+    def key(image: np.ndarray) -> str:
+        return hashlib.sha1(image.tobytes()).hexdigest()
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        found = self.by_image.get(self.key(image))
+        if found is None:
+            self.unknown += 1
+            return []
+        return found
+
+
+def test_labelled_detections_select_stems_that_are_in_the_truth(sim, tmp_path) -> None:
+    det = LabelDetections(sim)
+    out = run_replay(sim / "recording.mcap", tmp_path / "cam", camera=True, detector=det)
+    assert det.unknown == 0
+    counters = out.report["pipeline"]["counters"]
+    camera = out.report["pipeline"]["camera"]
+    assert counters["windows_camera"] > 0.9 * (counters["windows_camera"]
+                                               + counters.get("windows_lidar_only", 0))
+    assert counters["candidates_camera"] > 0 and counters["lidar_out_of_view"] > 0
+    # about two frames a second decoded and detected; the rest released undecoded
+    assert camera["frames_detected"] == counters["windows_camera"]
+    assert camera["frames_skipped"] > 3 * camera["frames_detected"]
+    rows = read_inventory(tmp_path / "cam" / "inventory.csv")
+    truth = read_truth(sim / "truth.csv")
+    p_inv, p_truth = common_plane(rows, truth)
+    from_camera = [i for i, r in enumerate(rows) if "camera" in r.based_on]
+    assert from_camera
+    for i in from_camera:
+        d = np.hypot(*(p_truth - p_inv[i]).T)
+        k = int(np.argmin(d))
+        assert d[k] < 0.3, (rows[i], truth[k])
+        assert abs(rows[i].dbh_cm - truth[k].dbh_cm) < 4 * rows[i].sigma_dbh_cm + 1.0
+    budget = out.report["uncertainty_budget"]["observation_dbh_sigma_cm_rms"]
+    assert budget["segmentation"] > 0
+
+
+def test_a_rig_without_a_camera_is_an_input_error(sim, tmp_path) -> None:
+    rig = replace(rig_of(sim / "recording.mcap"), camera=None)
+    with pytest.raises(InputError, match=r"\[camera\]"):
+        run_replay(sim / "recording.mcap", tmp_path, rig=rig, camera=True)
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"{MODEL} not built yet")
+def test_replay_camera_on_runs_the_onnx_detector_deterministically(sim, tmp_path) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    rec = str(sim / "recording.mcap")
+    assert main(["replay", rec, "--out", str(a), "--camera", "on"]) == 0
+    assert main(["replay", rec, "--out", str(b), "--camera", "on"]) == 0
+    assert (a / "inventory.csv").read_bytes() == (b / "inventory.csv").read_bytes()
+    report = json.loads((a / "report.json").read_text())
+    camera = report["pipeline"]["camera"]
+    assert camera["frames_detected"] > 10 and camera["detections"] > camera["frames_detected"]
+    assert report["pipeline"]["counters"]["candidates_camera"] > 0
+    assert "camera_detect" in report["timings_s"]
+    rows = read_inventory(a / "inventory.csv")
+    assert any("camera" in r.based_on for r in rows)
+
+
+def test_camera_on_without_camera_images_is_an_input_error(tmp_path) -> None:
+    from drivers.messages import NmeaSentence
+    from edge.recording.recorder import Recorder
+    from edge.sim.rigdefaults import DEFAULT_RIG_TOML
+
+    rec = tmp_path / "gnss_only.mcap"
+    with Recorder(rec, rig_toml=DEFAULT_RIG_TOML) as recorder:
+        for k in range(5):
+            t = 1_780_000_000_000_000_000 + k * 200_000_000
+            recorder.push(NmeaSentence(t, t, b"$GPGGA,000000.00,,,,,0,00,,,M,,M,,*66"))
+    with pytest.raises(InputError, match="no camera images"):
+        run_replay(rec, tmp_path / "out", camera=True)
+    assert main(["replay", str(rec), "--out", str(tmp_path / "cli"), "--camera", "on"]) == 2
