@@ -25,7 +25,7 @@ from edge.measure.circle import (
 )
 from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
-from edge.measure.correction import IDENTITY, Corrector
+from edge.measure.correction import Corrector, corrector_for
 from edge.measure.errors import MeasureError
 from edge.measure.extreme import (
     edge_geometry,
@@ -84,13 +84,15 @@ def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
 
 
 def measure_stem(
-    points: StemPoints, config: MeasureConfig | None = None, corrector: Corrector = IDENTITY
+    points: StemPoints, config: MeasureConfig | None = None, corrector: Corrector | None = None
 ) -> StemObservation | Rejection:
     """Measure one stem at breast height from one scan's candidate points.
 
     Returns a StemObservation (position at 1.3 m above the local ground, DBH cm, both with their
     random and systematic uncertainty and the per-stage budget) or a Rejection naming the gate
-    that failed (see edge.measure.gates). Raises MeasureError only for malformed arrays.
+    that failed (see edge.measure.gates). Raises MeasureError only for malformed arrays (and
+    CorrectionModelError for an unusable residual model). ``corrector`` None: the one the config
+    asks for (correction_enabled, correction_model; edge.measure.correction).
     """
     cfg = config or MeasureConfig()
     xyz, sensor, sweep = _validate(points)
@@ -331,6 +333,8 @@ def measure_stem(
         "box_size_px": float("nan") if points.box_size_px is None else float(points.box_size_px),
         "uncorrected_dbh_cm": dbh_cm,
     }
+    if corrector is None:
+        corrector = corrector_for(cfg.correction_enabled, cfg.correction_model)
     dbh_corr, s_corr = corrector.correct(dbh_cm, features)
     var["correction"] = float(s_corr) ** 2
 

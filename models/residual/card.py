@@ -1,0 +1,107 @@
+"""The model card's before/after table: held-out simulated recordings through the pipeline, the
+inventory without and with the residual correction, pooled over the runs' trees.
+
+Each recording is replayed once with the correction off; the same observations, corrected
+offline (edge.measure.correction.apply_correction, what measure_stem does with the correction
+on), are fused again by a fresh TreeMap in the pipeline's batches (one per measurement window).
+Trees are matched to truth.csv as `edge evaluate` does (lat/lon, 0.5 m gate) within --range of
+the path. Figures (cm): MAE, RMSE, R2, MRE (%), bias, and the 95 % DBH coverage. The row
+"circle_fit" fuses every observation's plain circle-fit DBH instead (the paper's geometric
+baseline, same weights and sigmas).
+
+    python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from itertools import groupby
+from pathlib import Path
+
+import numpy as np
+
+from edge.fusion.treemap import TreeMap
+from edge.measure.correction import apply_correction, corrector_for
+from edge.outputs.evaluate import Z95, common_plane, evaluate, read_truth
+from edge.outputs.inventory import rows_from_trees, write_inventory
+from edge.outputs.matching import match_points
+from edge.pipeline.config import EdgeConfig
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from dataset import cached_observations
+
+
+def pairs(rows, truth, range_m: float, gate_m: float = 0.5):
+    """(estimate, sigma, true) DBH arrays (cm) of the matched trees within range_m of the path."""
+    p_inv, p_truth = common_plane(rows, truth)
+    est, sig, true = [], [], []
+    for i, j in match_points(p_inv, p_truth, gate_m):
+        if truth[j].min_path_dist_m <= range_m:
+            est.append(rows[i].dbh_cm)
+            sig.append(rows[i].sigma_dbh_cm)
+            true.append(truth[j].dbh_cm)
+    return np.array(est), np.array(sig), np.array(true)
+
+
+def figures(est: np.ndarray, true: np.ndarray, sig: np.ndarray | None = None) -> dict:
+    e = est - true
+    ss_tot = float(np.sum((true - true.mean()) ** 2))
+    out = {"n": len(e), "mae_cm": float(np.mean(np.abs(e))),
+           "rmse_cm": float(np.sqrt(np.mean(e**2))), "r2": float(1 - np.sum(e**2) / ss_tot),
+           "mre_pct": float(100 * np.mean(np.abs(e) / true)), "bias_cm": float(np.mean(e))}
+    if sig is not None:
+        out["coverage95"] = float(np.mean(np.abs(e) <= Z95 * sig))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--range", type=float, default=6.0, dest="range_m")
+    ap.add_argument("--model", default="", help="ONNX file (default: the repository's)")
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--cache", type=Path, default=None, help="dataset.py --cache folder")
+    ap.add_argument("--inventories", type=Path, default=None,
+                    help="also write DIR/<run>_<circle|off|on>.csv (inventory.csv format)")
+    args = ap.parse_args(argv)
+    base = EdgeConfig()
+    config = replace(base, measure=replace(base.measure, correction_enabled=False))
+    corrector = corrector_for(True, args.model)
+    pooled: dict[str, list] = {"circle": [], "off": [], "on": []}
+    per_run: dict[str, dict] = {}
+    for run in args.runs:
+        truth = read_truth(run / "truth.csv")
+        obs, site = cached_observations(run, config, args.cache)
+        if site is None:
+            continue
+        maps = {k: TreeMap(config.fusion) for k in pooled}
+        for _, batch in groupby(obs, key=lambda o: o.t_ns):
+            batch = list(batch)
+            maps["circle"].update([replace(o, dbh_cm=o.features["circle_dbh_cm"]) for o in batch])
+            maps["off"].update(batch)
+            maps["on"].update([apply_correction(o, corrector) for o in batch])
+        per_run[run.name] = {}
+        for key, tm in maps.items():
+            rows = rows_from_trees(tm.trees(), site.origin)
+            if args.inventories:
+                args.inventories.mkdir(parents=True, exist_ok=True)
+                write_inventory(args.inventories / f"{run.name}_{key}.csv", rows)
+            pooled[key].append(pairs(rows, truth, args.range_m))
+            per_run[run.name][key] = evaluate(rows, truth, range_m=args.range_m).to_dict()
+    table = {}
+    for key, label in (("circle", "circle_fit"), ("off", "uncorrected"), ("on", "corrected")):
+        est, sig, true = (np.concatenate(v) for v in zip(*pooled[key], strict=True))
+        table[label] = figures(est, true, sig)
+    report = {"range_m": args.range_m, "runs": [r.name for r in args.runs], "trees": table,
+              "per_run": per_run}
+    text = json.dumps(report, indent=1)
+    if args.out:
+        args.out.write_text(text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
