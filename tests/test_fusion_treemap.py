@@ -141,7 +141,33 @@ def test_merging_is_what_removes_the_duplicates():
             for _ in range(2)
         ]
         kept.update(batch)
-    assert len(kept.trees()) == 2
+    confirmed = [t for t in kept.tracks() if t.status is TrackStatus.CONFIRMED]
+    assert len(confirmed) == 2
+    # the output still reports one: a centre inside another stem is not a second tree
+    assert len(kept.shadowed()) == 1 and len(kept.trees()) == 1
+
+
+def test_a_bad_reading_inside_a_stem_is_not_reported_and_the_evidence_decides():
+    """Half-DBH readings at a big stem's centre (a partial arc, a branch) fail the DBH gate and
+    form their own track; two stems cannot stand inside one another, so only the track with
+    more observations is reported, and its estimate is untouched."""
+    rng = np.random.default_rng(8)
+    treemap = TreeMap(FusionConfig(confirm_hits=3))
+    for k in range(40):
+        batch = [_obs(k, 1.0 + rng.normal(0, 0.01), 2.0 + rng.normal(0, 0.01), 48 + rng.normal())]
+        if 10 <= k < 16:  # six bad readings, 5 cm off the centre, half the diameter
+            batch.append(_obs(k, 1.05, 2.0, 23.0 + rng.normal(0, 0.5)))
+        treemap.update(batch)
+    confirmed = [t for t in treemap.tracks() if t.status is TrackStatus.CONFIRMED]
+    assert len(confirmed) == 2
+    (tree,) = treemap.trees()
+    assert tree.n_obs == 40 and abs(tree.dbh_cm - 48.0) < 1.0
+    assert treemap.shadowed() == [max(t.track_id for t in confirmed)]
+    assert len(treemap) == 1
+    # a small stem beside the big one (circles touching, not inside) stays a tree
+    for k in range(40, 50):
+        treemap.update([_obs(k, 1.0 + 0.24 + 0.06, 2.0, 12.0 + rng.normal(0, 0.5))])
+    assert len(treemap.trees()) == 2
 
 
 def test_two_confirmed_duplicates_merge_into_the_lower_id():

@@ -4,6 +4,8 @@
 - :mod:`edge.fusion.track`: one tree's Kalman state, its systematic floor and its lifecycle.
 - :mod:`edge.fusion.treemap`: :class:`TreeMap`, association, lifecycle and duplicate merging.
 - :mod:`edge.fusion.temporal`: the residual-learning paper's temporal DBH filters.
+- :mod:`edge.fusion.drift`: the drifting GNSS bias: its correlation time read from the map,
+  the share of it a tree's observations average out.
 - :mod:`edge.fusion.store`: :class:`TreeStore`, the tree map in SQLite (WAL), kill -9 safe.
 """
 

@@ -24,13 +24,18 @@ class FusionConfig:
         few cm: a wide gate costs nothing and rarely splits a tree).
     search_radius_m: only tracks within this horizontal distance (m) of an observation are gated;
         also the cell size of the spatial grid.
-    confirm_hits: observations a tentative track needs to become a confirmed tree.
+    confirm_hits: observations a tentative track needs to become a confirmed tree. 3 by
+        default: a stem seen only briefly (occluded, or at the end of a drive) still counts;
+        10 removes the rare RTK-float duplicate (at most 7 observations on simulated drives)
+        at the cost of such stems.
     tentative_window_s: a tentative track not confirmed this many seconds (observation time)
         after its first observation is dropped.
     merge_probability: chi-square probability (3 dof) under which two tracks whose stem circles
         overlap are one tree (0.999: squared Mahalanobis distance 16.27).
     merge_max_distance_m: two tracks further apart than this (m) are never merged.
-    process_sigma_pos_m: process noise of the static model, m per sqrt(second).
+    process_sigma_pos_m: process noise of the static model, m per sqrt(second). 0 by default: a
+        stem does not move, and any process noise turns the filter into a fading memory that
+        follows a drifting GNSS bias instead of averaging it over the pass (edge.fusion.drift).
     process_sigma_dbh_cm: process noise of the static model on DBH, cm per sqrt(second).
     dbh_filter: which estimator gives a tree's reported DBH: "fusion" (the Kalman filter with the
         systematic floor, the default) or one of the paper's temporal filters.
@@ -43,7 +48,7 @@ class FusionConfig:
     tentative_window_s: float = 5.0
     merge_probability: float = 0.999
     merge_max_distance_m: float = 0.3
-    process_sigma_pos_m: float = 0.0005
+    process_sigma_pos_m: float = 0.0
     process_sigma_dbh_cm: float = 0.005
     dbh_filter: DbhFilterName = "fusion"
     unit_id: str = "local"

@@ -6,12 +6,17 @@ commits the batch's changed and removed tracks and the map's counters (``next_id
 restart :meth:`TreeStore.load`s it and feeds the batches after ``TreeMap.batches`` again (or
 resumes after the caller's own ``cursor`` token, committed with the batch): the map goes on exactly
 as an uninterrupted run (floats are stored as IEEE doubles, bit for bit).
+
+Beside the map a caller may commit, in the same transaction, its own ``state`` (key -> text,
+e.g. counters) and ``log`` entries (text appended in order, e.g. the observations fed so far), so
+what it reports about the run survives with the map (edge.pipeline.checkpoint does).
 """
 
 from __future__ import annotations
 
 import json
 import sqlite3
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from types import TracebackType
@@ -20,10 +25,13 @@ import numpy as np
 
 from edge.errors import InputError
 from edge.fusion.config import FusionConfig
+from edge.fusion.drift import DriftMoments
 from edge.fusion.track import Track, TrackStatus
 from edge.fusion.treemap import TreeMap
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"
+#: older schemas this edge upgrades in place (1: no drift moments; they load as None)
+_UPGRADES = {"1": "ALTER TABLE tracks ADD COLUMN drift BLOB"}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -43,14 +51,17 @@ CREATE TABLE IF NOT EXISTS tracks (
     dbh_values BLOB NOT NULL,
     dbh_sigmas BLOB NOT NULL,
     based_on TEXT NOT NULL,
-    units TEXT NOT NULL
+    units TEXT NOT NULL,
+    drift BLOB
 );
+CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
 
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
-    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units"
+    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift"
 )
+_N_COLUMNS = 17
 
 
 class StoreError(InputError):
@@ -80,13 +91,57 @@ def _row(track: Track) -> tuple:
         _f64(sigmas),
         json.dumps(list(track.based_on)),
         json.dumps(list(track.units)),
+        None if track.drift is None else _drift_bytes(track.drift),
+    )
+
+
+def _drift_bytes(m: DriftMoments) -> bytes:
+    """Every field of the drift moments as IEEE doubles (the full 2 x 2 sums: bit for bit)."""
+    parts = [m.anchor_en, [float(m.n)], m.sum_d, m.sum_dd, [m.sum_r], m.sum_c, [m.sum_other]]
+    return (
+        np.concatenate([np.ravel(np.asarray(v, dtype=np.float64)) for v in parts])
+        .astype("<f8")
+        .tobytes()
+    )
+
+
+def _drift(blob: bytes | None) -> DriftMoments | None:
+    if blob is None:
+        return None
+    a = np.frombuffer(blob, dtype="<f8")
+    if a.shape != (15,):
+        raise ValueError(f"drift moments need 15 values, got {a.size}")
+    return DriftMoments(
+        a[0:2].copy(),
+        int(a[2]),
+        a[3:5].copy(),
+        a[5:9].reshape(2, 2).copy(),
+        float(a[9]),
+        a[10:14].reshape(2, 2).copy(),
+        float(a[14]),
     )
 
 
 def _track(row: tuple) -> Track:
-    (tid, status, n_obs, first, last, x, p, w_pos, s_pos, w_dbh, s_dbh, t, v, sg, based, units) = (
-        row
-    )
+    (
+        tid,
+        status,
+        n_obs,
+        first,
+        last,
+        x,
+        p,
+        w_pos,
+        s_pos,
+        w_dbh,
+        s_dbh,
+        t,
+        v,
+        sg,
+        based,
+        units,
+        drift,
+    ) = row
     return Track(
         int(tid),
         np.frombuffer(x, dtype="<f8"),
@@ -104,6 +159,7 @@ def _track(row: tuple) -> Track:
         dbh_sigmas_cm=np.frombuffer(sg, dtype="<f8"),
         based_on=tuple(json.loads(based)),
         units=tuple(json.loads(units)),
+        drift=_drift(drift),
     )
 
 
@@ -124,6 +180,12 @@ class TreeStore:
             self._db.execute(f"PRAGMA synchronous={synchronous}")
             self._db.executescript(_SCHEMA)
             version = self._meta().get("schema_version")
+            if version in _UPGRADES:
+                self._db.execute(_UPGRADES[version])
+                self._db.execute(
+                    "UPDATE meta SET value = ? WHERE key = 'schema_version'", (SCHEMA_VERSION,)
+                )
+                version = SCHEMA_VERSION
         except sqlite3.DatabaseError as exc:
             raise StoreError(
                 f"{self.path}: not a tree store ({exc}); remove it or name another file"
@@ -160,13 +222,34 @@ class TreeStore:
         """The resume token saved with the last committed batch (None if none was given)."""
         return self._meta().get("cursor")
 
-    def save(self, treemap: TreeMap, *, cursor: str | None = None) -> None:
+    def state(self) -> dict[str, str]:
+        """The caller's ``state`` entries committed so far (see :meth:`save`)."""
+        return {k[6:]: v for k, v in self._meta().items() if k.startswith("state.")}
+
+    def log(self) -> list[str]:
+        """The caller's ``log`` entries committed so far, in order (see :meth:`save`)."""
+        try:
+            return [r[0] for r in self._db.execute("SELECT entry FROM log ORDER BY seq")]
+        except sqlite3.DatabaseError as exc:
+            raise StoreError(f"{self.path}: damaged tree store ({exc}); start a new store") from exc
+
+    def save(
+        self,
+        treemap: TreeMap,
+        *,
+        cursor: str | None = None,
+        state: dict[str, str] | None = None,
+        log: Sequence[str] = (),
+    ) -> None:
         """Commit the tracks changed and removed since the last save, the counters and, if
-        given, ``cursor`` (a caller's resume token, e.g. the log time of the last message fed)
-        as one transaction."""
+        given, ``cursor`` (a caller's resume token, e.g. the log time of the last message fed),
+        ``state`` (the caller's key -> text, replacing those keys) and ``log`` (text entries
+        appended to the caller's log) as one transaction."""
         changed, removed = treemap.drain_changes()
         tracks = [treemap.track(i) for i in changed]
-        self._commit(tracks, removed, treemap, replace_all=False, cursor=cursor)
+        self._commit(
+            tracks, removed, treemap, replace_all=False, cursor=cursor, state=state, log=log
+        )
 
     def save_all(self, treemap: TreeMap, *, cursor: str | None = None) -> None:
         """Replace the stored state with the whole map, as one transaction."""
@@ -181,6 +264,8 @@ class TreeStore:
         *,
         replace_all: bool,
         cursor: str | None,
+        state: dict[str, str] | None = None,
+        log: Sequence[str] = (),
     ) -> None:
         meta = {
             "schema_version": SCHEMA_VERSION,
@@ -191,18 +276,21 @@ class TreeStore:
         }
         if cursor is not None:
             meta["cursor"] = cursor
-        placeholders = ", ".join("?" * 16)
+        meta |= {f"state.{k}": v for k, v in (state or {}).items()}
+        placeholders = ", ".join("?" * _N_COLUMNS)
         db = self._db
         db.execute("BEGIN IMMEDIATE")
         try:
             if replace_all:
                 db.execute("DELETE FROM tracks")
+                db.execute("DELETE FROM log")
             db.executemany("DELETE FROM tracks WHERE id = ?", [(i,) for i in removed])
             db.executemany(
                 f"INSERT OR REPLACE INTO tracks ({_COLUMNS}) VALUES ({placeholders})",
                 [_row(t) for t in tracks],
             )
             db.executemany("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", meta.items())
+            db.executemany("INSERT INTO log (entry) VALUES (?)", [(e,) for e in log])
         except BaseException:
             db.execute("ROLLBACK")
             raise
@@ -221,3 +309,10 @@ class TreeStore:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def remove_store(path: str | Path) -> None:
+    """Delete a store file and its WAL and shared-memory companions (absent ones are fine)."""
+    path = Path(path)
+    for p in (path, path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")):
+        p.unlink(missing_ok=True)

@@ -12,13 +12,20 @@ uncorrelated.
   Q = diag(qp^2, qp^2, qd^2) * dt (``process_sigma_*`` per sqrt(second) of observation time) is
   updated with the RANDOM covariances only: its covariance P is the error of averaging e_i, which
   shrinks about as 1/n.
-- The SYSTEMATIC part is not averaged down: the track keeps the information-weighted mean of the
-  observations' systematic covariances, S_bar = sum(w_i S_i) / sum(w_i) with w_i = 1 / (trace of
-  the random position covariance / 2) for position and w_i = 1 / sigma_random_dbh^2 for DBH (the
-  weights the filter gives the observations, so S_bar is the systematic covariance of the filter's
-  weighted mean when every scan sees the same b).
-- The reported covariance is P + S_bar: a floor that 50 correlated observations do not shrink by
+- The SYSTEMATIC part is not averaged down. Observation i's systematic error is b_i = S_i^(1/2) xi
+  with one xi common to the tree (fully correlated, each scan with its own size S_i), so the
+  filter's weighted mean carries sum(w_i b_i) / sum(w_i), of covariance M M^T with M = sum(w_i
+  S_i^(1/2)) / sum(w_i) (symmetric square roots; for DBH the weighted mean of the sigmas,
+  squared), w_i = 1 / (trace of the random position covariance / 2) for position and w_i = 1 /
+  sigma_random_dbh^2 for DBH (the weights the filter gives the observations). M M^T is at most
+  the weighted mean of the S_i (Jensen), to which it is equal when every scan has the same S.
+- The reported covariance is P + M M^T: a floor that 50 correlated observations do not shrink by
   sqrt(50).
+- Except for the GNSS bias, which is not constant but drifts (edge.fusion.drift): when the tree
+  map is given each batch's GNSS-bias covariance C, the track also keeps ``drift`` moments, and
+  with the map's correlation time tau the floor's GNSS share is K(tau) C_bar instead of C_bar
+  (K: the Gauss-Markov averaging factor over the tree's observation times). A track without
+  drift moments (e.g. restored from a store that does not keep them) keeps the full floor.
 
 Lifecycle: TENTATIVE on its first observation, CONFIRMED once it holds ``confirm_hits`` associated
 observations, DROPPED (removed from the map) if still tentative ``tentative_window_s`` after its
@@ -28,12 +35,14 @@ first observation. A confirmed tree is never dropped; it can only be merged into
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from edge.fusion.config import FusionConfig
+from edge.fusion.drift import DriftMoments, gm_average_factor
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
@@ -104,6 +113,24 @@ def systematic_covariance(obs: StemObservation) -> np.ndarray:
     return cov
 
 
+def sqrtm_psd(cov: np.ndarray) -> np.ndarray:
+    """The symmetric square root of a (2, 2) positive semi-definite matrix (closed form:
+    (A + sqrt(det A) I) / sqrt(trace A + 2 sqrt(det A)); zero for the zero matrix)."""
+    a = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
+    root_det = math.sqrt(max(float(np.linalg.det(a)), 0.0))
+    scale = float(np.trace(a)) + 2.0 * root_det
+    if scale <= 0.0:
+        return np.zeros((2, 2))
+    return (a + root_det * np.eye(2)) / math.sqrt(scale)
+
+
+def psd_clip(cov: np.ndarray) -> np.ndarray:
+    """A symmetric matrix with its negative eigenvalues set to zero."""
+    a = 0.5 * (cov + cov.T)
+    vals, vecs = np.linalg.eigh(a)
+    return (vecs * np.clip(vals, 0.0, None)) @ vecs.T
+
+
 def _weights(r: np.ndarray) -> tuple[float, float]:
     """Scalar information weights (position, dbh) of a (3, 3) random covariance."""
     pos_var = max(float(np.trace(r[:2, :2])) / 2.0, 1e-12)
@@ -136,6 +163,7 @@ class Track:
         dbh_sigmas_cm: np.ndarray,
         based_on: tuple[str, ...],
         units: tuple[str, ...],
+        drift: DriftMoments | None = None,
     ) -> None:
         self.track_id = track_id
         self.kf = KalmanFilter(dim_x=3, dim_z=3)
@@ -156,13 +184,28 @@ class Track:
         self._dbh_sigmas: list[float] = [float(v) for v in dbh_sigmas_cm]
         self.based_on = based_on
         self.units = units
+        #: moments for the GNSS drift model (None: no GNSS-bias covariance was given)
+        self.drift = drift
 
     @classmethod
-    def start(cls, track_id: int, obs: StemObservation, config: FusionConfig) -> Track:
-        """A new track from its first observation (tentative unless confirm_hits <= 1)."""
+    def start(
+        cls,
+        track_id: int,
+        obs: StemObservation,
+        config: FusionConfig,
+        gnss_bias_cov_en: np.ndarray | None = None,
+    ) -> Track:
+        """A new track from its first observation (tentative unless confirm_hits <= 1).
+
+        gnss_bias_cov_en: the (2, 2) GNSS-bias covariance (m^2) at the observation's time (the
+        part of its systematic position covariance that drifts), or None when unknown."""
         r = random_covariance(obs)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
+        drift = None
+        if gnss_bias_cov_en is not None:
+            drift = DriftMoments.first(observation_vector(obs), r[:2, :2],
+                                       np.asarray(gnss_bias_cov_en, float), s[:2, :2])
         return cls(
             track_id,
             observation_vector(obs),
@@ -172,14 +215,15 @@ class Track:
             first_seen_ns=obs.t_ns,
             last_seen_ns=obs.t_ns,
             sys_w_pos=w_pos,
-            sys_sum_pos=w_pos * s[:2, :2],
+            sys_sum_pos=w_pos * sqrtm_psd(s[:2, :2]),
             sys_w_dbh=w_dbh,
-            sys_sum_dbh=w_dbh * s[2, 2],
+            sys_sum_dbh=w_dbh * math.sqrt(s[2, 2]),
             dbh_t_ns=np.array([obs.t_ns], dtype=np.int64),
             dbh_values_cm=np.array([obs.dbh_cm]),
             dbh_sigmas_cm=np.array([obs.sigma_dbh_random_cm]),
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
+            drift=drift,
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -195,10 +239,32 @@ class Track:
 
     @property
     def s_systematic(self) -> np.ndarray:
-        """(3, 3) systematic floor: the information-weighted mean of the observations' parts."""
+        """(3, 3) systematic floor with the GNSS bias taken as constant: M M^T for M the
+        information-weighted mean of the observations' systematic square roots (module doc)."""
         s = np.zeros((3, 3))
-        s[:2, :2] = self.sys_sum_pos / self.sys_w_pos
-        s[2, 2] = self.sys_sum_dbh / self.sys_w_dbh
+        m = self.sys_sum_pos / self.sys_w_pos
+        s[:2, :2] = m @ m.T
+        s[2, 2] = (self.sys_sum_dbh / self.sys_w_dbh) ** 2
+        return s
+
+    def gnss_average_factor(self, gnss_tau_s: float) -> float:
+        """K(tau) over this track's observation times (1 without drift moments or for an
+        infinite tau), each observation weighted by its DBH random information 1 / sigma^2: a
+        stand-in, kept in the stored DBH sequence, for the filter's position weights (both
+        follow the points and the range of the scan; on the RTK-float runs it gives 95 % ellipses
+        covering 0.93 against 0.95 with the position weights and 0.91 with equal weights)."""
+        if self.drift is None or not math.isfinite(gnss_tau_s):
+            return 1.0
+        t, _, sigmas = self.dbh_sequence
+        return float(gm_average_factor(t, gnss_tau_s, 1.0 / np.maximum(sigmas, 1e-9) ** 2))
+
+    def floor(self, gnss_tau_s: float = math.inf) -> np.ndarray:
+        """(3, 3) reported systematic floor: :attr:`s_systematic` with the GNSS share of its
+        position part averaged over the observation times, (1 - K) C_bar taken off."""
+        s = self.s_systematic
+        k = self.gnss_average_factor(gnss_tau_s)
+        if k < 1.0 and self.drift is not None:
+            s[:2, :2] = psd_clip(s[:2, :2] - (1.0 - k) * self.drift.mean_c)
         return s
 
     def process_noise(self, t_ns: int, config: FusionConfig) -> np.ndarray:
@@ -208,18 +274,30 @@ class Track:
         qd = config.process_sigma_dbh_cm**2 * dt_s
         return np.diag([qp, qp, qd])
 
-    def update(self, obs: StemObservation, config: FusionConfig) -> None:
+    def update(
+        self,
+        obs: StemObservation,
+        config: FusionConfig,
+        gnss_bias_cov_en: np.ndarray | None = None,
+    ) -> None:
         """Fold in one associated observation: predict to its time, update with its random part,
-        add its systematic part to the floor, advance the lifecycle."""
+        add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en: see
+        :meth:`start`; a track started without it keeps no drift moments)."""
         self.kf.predict(Q=self.process_noise(obs.t_ns, config))
         r = random_covariance(obs)
         self.kf.update(observation_vector(obs), R=r)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
         self.sys_w_pos += w_pos
-        self.sys_sum_pos = self.sys_sum_pos + w_pos * s[:2, :2]
+        self.sys_sum_pos = self.sys_sum_pos + w_pos * sqrtm_psd(s[:2, :2])
         self.sys_w_dbh += w_dbh
-        self.sys_sum_dbh += w_dbh * s[2, 2]
+        self.sys_sum_dbh += w_dbh * math.sqrt(s[2, 2])
+        if self.drift is not None:
+            if gnss_bias_cov_en is None:
+                self.drift = None  # an observation of unknown GNSS bias: back to the full floor
+            else:
+                self.drift.add(observation_vector(obs), r[:2, :2],
+                               np.asarray(gnss_bias_cov_en, float), s[:2, :2])
         self.n_obs += 1
         self.first_seen_ns = min(self.first_seen_ns, obs.t_ns)
         self.last_seen_ns = max(self.last_seen_ns, obs.t_ns)
@@ -244,6 +322,10 @@ class Track:
         self.sys_sum_pos = self.sys_sum_pos + other.sys_sum_pos
         self.sys_w_dbh += other.sys_w_dbh
         self.sys_sum_dbh += other.sys_sum_dbh
+        if self.drift is not None and other.drift is not None:
+            self.drift.merge(other.drift)
+        else:
+            self.drift = None
         self.n_obs += other.n_obs
         self.first_seen_ns = min(self.first_seen_ns, other.first_seen_ns)
         self.last_seen_ns = max(self.last_seen_ns, other.last_seen_ns)
@@ -275,15 +357,16 @@ class Track:
             np.array(self._dbh_sigmas, dtype=np.float64),
         )
 
-    def estimate(self, config: FusionConfig) -> TreeEstimate:
-        """The reported tree: filter state with the systematic floor added to its covariance.
+    def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf) -> TreeEstimate:
+        """The reported tree: filter state with the systematic floor (:meth:`floor` at the map's
+        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
 
         With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
         """
         x = self.x
         p = self.kf.P
-        s = self.s_systematic
+        s = self.floor(gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         cov = 0.5 * (cov + cov.T)
         dbh = float(x[2])

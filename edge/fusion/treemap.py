@@ -15,6 +15,14 @@ Per batch (one scan's observations):
    agree within the chi-square (3 dof) gate of ``merge_probability`` (covariance
    P_a + P_b + S_a + S_b) are one tree; the lower id absorbs the higher.
 5. Lifecycle: tentative tracks older than ``tentative_window_s`` are dropped.
+6. Output: two confirmed tracks whose centres lie inside one another's stem (distance below the
+   larger radius) cannot be two stems, whatever their DBH: the one with fewer observations is a
+   bad reading of the other (a partial arc or a branch at the stem: half the DBH at the same
+   place) and is not reported (:meth:`TreeMap.shadowed`). Both tracks are kept and keep
+   growing, so the choice follows the evidence and no observation is lost.
+7. Output: the GNSS bias drifts (edge.fusion.drift): given each batch's GNSS-bias covariance,
+   the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
+   and each tree's floor keeps only the share of the bias its observation times do not average.
 
 Deterministic: a batch is sorted by (t_ns, east, north, dbh) before use, candidates are visited in
 id order, new ids come from a counter, no set or dict iteration order reaches the result.
@@ -34,6 +42,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
 from edge.fusion.config import FusionConfig
+from edge.fusion.drift import map_tau_s
 from edge.fusion.temporal import DbhSeries
 from edge.fusion.track import (
     Track,
@@ -176,12 +185,25 @@ class TreeMap:
         return changed, removed
 
     # -- the update -----------------------------------------------------------------------------
-    def update(self, observations: Sequence[StemObservation]) -> list[int]:
+    def update(
+        self,
+        observations: Sequence[StemObservation],
+        gnss_bias_cov_en: np.ndarray | None = None,
+    ) -> list[int]:
         """Fold in one batch of observations; returns the sorted ids of confirmed trees whose
         estimate changed (``last_removed`` then lists confirmed trees merged away).
 
+        gnss_bias_cov_en: the (2, 2) covariance (m^2) of the GNSS position bias common to the
+        batch (one scan: one pose), the part of the observations' systematic position covariance
+        that drifts; None when unknown (the trees then keep the full floor).
+
         An unusable observation (:func:`invalid_reason`) is skipped, counted in ``skipped`` and
         logged; the rest of the batch is fused."""
+        if gnss_bias_cov_en is not None:
+            gnss_bias_cov_en = np.asarray(gnss_bias_cov_en, dtype=np.float64).reshape(2, 2)
+            if not np.isfinite(gnss_bias_cov_en).all():
+                self.skipped["non_finite_gnss_bias"] += 1
+                gnss_bias_cov_en = None
         touched: set[int] = set()
         removed_confirmed: set[int] = set()
         usable = []
@@ -204,11 +226,13 @@ class TreeMap:
                 if track_id is None:
                     track_id = self.next_id
                     self.next_id += 1
-                    self._tracks[track_id] = Track.start(track_id, obs, self.config)
+                    self._tracks[track_id] = Track.start(
+                        track_id, obs, self.config, gnss_bias_cov_en
+                    )
                     if self._tracks[track_id].status is TrackStatus.TENTATIVE:
                         self._tentative.add(track_id)
                 else:
-                    self._tracks[track_id].update(obs, self.config)
+                    self._tracks[track_id].update(obs, self.config, gnss_bias_cov_en)
                 track = self._tracks[track_id]
                 self._grid.put(track_id, track.x[0], track.x[1])
                 touched.add(track_id)
@@ -343,18 +367,57 @@ class TreeMap:
             self._remove(track_id)
 
     # -- output ---------------------------------------------------------------------------------
+    def gnss_bias_tau_s(self) -> float:
+        """The GNSS bias's correlation time (s) read from the confirmed trees' scatter
+        (:func:`edge.fusion.drift.map_tau_s`); inf when no tree tells (then K = 1)."""
+        items = [
+            (t.drift, t.dbh_sequence[0])
+            for t in self.tracks()
+            if t.status is TrackStatus.CONFIRMED and t.drift is not None
+        ]
+        return map_tau_s(items)
+
+    def shadowed(self) -> list[int]:
+        """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed track
+        with more observations (ties: the lower id wins), or has such a track inside its own."""
+        confirmed = {
+            t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED
+        }
+        out: set[int] = set()
+        for track_id in sorted(confirmed):
+            a = confirmed[track_id]
+            for other_id in self._grid.near(a.x[0], a.x[1]):
+                b = confirmed.get(other_id)
+                if b is None or other_id <= track_id:
+                    continue
+                distance = math.hypot(a.x[0] - b.x[0], a.x[1] - b.x[1])
+                if distance < max(a.x[2], b.x[2], 0.0) / 200.0:
+                    weaker = b if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) else a
+                    out.add(weaker.track_id)
+        return sorted(out)
+
+    def reported(self) -> list[Track]:
+        """The tracks the inventory reports: confirmed and not :meth:`shadowed`, in id order."""
+        hidden = set(self.shadowed())
+        return [
+            t
+            for t in self.tracks()
+            if t.status is TrackStatus.CONFIRMED and t.track_id not in hidden
+        ]
+
     def trees(self) -> list[TreeEstimate]:
-        """The confirmed trees, in id order."""
-        return [t.estimate(self.config) for t in self.tracks() if t.status is TrackStatus.CONFIRMED]
+        """The reported trees (confirmed, not :meth:`shadowed`), in id order."""
+        tau = self.gnss_bias_tau_s()
+        return [t.estimate(self.config, tau) for t in self.reported()]
 
     def dbh_series(self) -> list[DbhSeries]:
         """Each confirmed tree's DBH sequence with the default fusion's estimate (no truth)."""
         out: list[DbhSeries] = []
-        for t in self.tracks():
-            if t.status is TrackStatus.CONFIRMED:
-                _, values, sigmas = t.dbh_sequence
-                out.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2])))
+        for t in self.reported():
+            _, values, sigmas = t.dbh_sequence
+            out.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2])))
         return out
 
     def __len__(self) -> int:
-        return sum(1 for t in self._tracks.values() if t.status is TrackStatus.CONFIRMED)
+        """The number of reported trees (as :meth:`trees` gives)."""
+        return len(self.reported())

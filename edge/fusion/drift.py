@@ -1,0 +1,203 @@
+"""The GNSS position bias as what it is: a slowly varying error common to every stem seen at the
+same time, and how much of it a tree's many observations average out.
+
+Model. The GNSS error in site ENU is a stationary first-order Gauss-Markov (exponentially
+correlated) process b(t) of covariance C (the receiver's GST, the part of it that the pose config
+calls a bias) and unknown correlation time tau: E[b(t) b(t')^T] = C exp(-|t - t'| / tau). A tree's
+estimate is (close to) the mean of its n observations at times t_i, so its GNSS error is the mean
+of b(t_i), of covariance K C with
+
+    K(tau) = (1 / n^2) sum_ij exp(-|t_i - t_j| / tau),   1/n <= K <= 1.
+
+K = 1 (the bias fully common to the tree's observations) is what the tree map assumes without
+this module; it is right for a tree seen briefly against tau and far too wide for a tree seen over
+several tau, as the RTK-float drift over a 20 s pass shows.
+
+tau is not configured: it is read from the map itself. The observations of one tree scatter about
+their mean by the random noise plus the part of b that varied while the tree was seen: per axis
+E[s^2] = c (1 - K(tau)) + r (1 - 1/n) (c, r: mean GNSS-bias and random variances per axis). Each
+tree where the GNSS bias dominates the other systematic parts (shape, heading x range, extrinsics,
+whose view-dependent share would otherwise pass for drift) gives one tau_j, and the map uses the
+median over those trees (robust to a tree with a wrong association). With no such tree, or no
+excess scatter, tau is infinite and K = 1: the conservative floor.
+
+Times are int64 ns; positions in site ENU metres; variances in m^2.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+_NS = 1e9
+#: candidate correlation times (s) for the per-tree solve; the top one stands for "infinite"
+TAU_GRID_S = np.geomspace(0.25, 1.0e5, 160)
+#: a tree informs tau only with at least this many observations
+MIN_OBS_FOR_TAU = 10
+
+
+def gm_average_factor(
+    t_ns: np.ndarray, tau_s: float | np.ndarray, weights: np.ndarray | None = None
+) -> np.ndarray | float:
+    """K(tau): the variance of the weighted mean of a Gauss-Markov process sampled at ``t_ns``
+    (int64 ns, any order) relative to its variance, for one tau or an array of them (s);
+    ``weights`` (one per sample, > 0; equal when None) are normalised here:
+    K = sum_ij w_i w_j exp(-|t_i - t_j| / tau) / (sum w)^2.
+
+    O(n) per tau, vectorised over the taus: with a_i = t_i / tau sorted, sum_{j<i} w_j exp(a_j -
+    a_i) is exp(L_{i-1} - a_i) for L the running log-sum-exp of log w + a (numpy's
+    logaddexp.accumulate: no overflow for long spans)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    order = np.argsort(t, kind="stable")
+    t = t[order]
+    n = t.size
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64)[order]
+    scalar = np.ndim(tau_s) == 0
+    taus = np.atleast_1d(np.asarray(tau_s, dtype=np.float64))
+    out = np.ones_like(taus)
+    finite = np.isfinite(taus)
+    if n > 1 and finite.any():
+        w = w / w.sum()
+        rel_s = (t - t[0]).astype(np.float64) / _NS
+        a = rel_s[None, :] / taus[finite, None]  # (n_tau, n)
+        running = np.logaddexp.accumulate(np.log(w)[None, :] + a, axis=1)
+        cross = (w[None, 1:] * np.exp(running[:, :-1] - a[:, 1:])).sum(axis=1)
+        out[finite] = np.sum(w**2) + 2.0 * cross
+    return float(out[0]) if scalar else out
+
+
+@dataclass
+class DriftMoments:
+    """Running moments of one tree's observations for the drift model (equal weights).
+
+    anchor_en: the first observation (m), the origin of the sums (no cancellation far from the
+    site origin); n: observations; sum_d, sum_dd: sums of d = z - anchor (m) and of d d^T (m^2);
+    sum_r: sum of the per-axis random variances (m^2); sum_c: sum of the (2, 2) GNSS-bias
+    covariances (m^2); sum_other: sum of the per-axis systematic variances other than the GNSS
+    bias (m^2)."""
+
+    anchor_en: np.ndarray
+    n: int
+    sum_d: np.ndarray
+    sum_dd: np.ndarray
+    sum_r: float
+    sum_c: np.ndarray
+    sum_other: float
+
+    SIZE = 14
+
+    @classmethod
+    def first(
+        cls, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray
+    ) -> DriftMoments:
+        """The moments of one observation at z_en with random r_cov, GNSS-bias c_cov and total
+        systematic s_cov (each (2, 2), m^2)."""
+        m = cls(np.asarray(z_en, float)[:2].copy(), 0, np.zeros(2), np.zeros((2, 2)), 0.0,
+                np.zeros((2, 2)), 0.0)
+        m.add(z_en, r_cov, c_cov, s_cov)
+        return m
+
+    def add(
+        self, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray
+    ) -> None:
+        """Add one observation (arguments as for :meth:`first`)."""
+        d = np.asarray(z_en, float)[:2] - self.anchor_en
+        c = np.asarray(c_cov, float)
+        self.n += 1
+        self.sum_d = self.sum_d + d
+        self.sum_dd = self.sum_dd + np.outer(d, d)
+        self.sum_r += float(np.trace(r_cov)) / 2.0
+        self.sum_c = self.sum_c + c
+        self.sum_other += max(float(np.trace(s_cov) - np.trace(c)) / 2.0, 0.0)
+
+    def merge(self, other: DriftMoments) -> None:
+        """Pool another tree's moments into these (re-anchored at this anchor)."""
+        shift = other.anchor_en - self.anchor_en
+        self.sum_dd = (
+            self.sum_dd
+            + other.sum_dd
+            + np.outer(shift, other.sum_d)
+            + np.outer(other.sum_d, shift)
+            + other.n * np.outer(shift, shift)
+        )
+        self.sum_d = self.sum_d + other.sum_d + other.n * shift
+        self.n += other.n
+        self.sum_r += other.sum_r
+        self.sum_c = self.sum_c + other.sum_c
+        self.sum_other += other.sum_other
+
+    # -- derived --------------------------------------------------------------------------------
+    @property
+    def mean_c(self) -> np.ndarray:
+        """(2, 2) mean GNSS-bias covariance of the observations, m^2."""
+        return self.sum_c / max(self.n, 1)
+
+    @property
+    def scatter(self) -> float:
+        """Per-axis variance of the observations about their mean, m^2."""
+        if self.n < 2:
+            return 0.0
+        mean = self.sum_d / self.n
+        cov = self.sum_dd / self.n - np.outer(mean, mean)
+        return max(float(np.trace(cov)) / 2.0, 0.0)
+
+    def informative(self) -> bool:
+        """Whether this tree can tell drift from other view-dependent scatter: enough
+        observations, and a GNSS bias at least as large as the other systematic parts."""
+        if self.n < MIN_OBS_FOR_TAU:
+            return False
+        c = float(np.trace(self.mean_c)) / 2.0
+        return c > 0.0 and c >= self.sum_other / self.n
+
+    def tau_s(self, t_ns: np.ndarray) -> float:
+        """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
+        1/n) matches the observed one (inf when the scatter is within the random noise; the
+        smallest grid tau when it exceeds all the GNSS bias could give)."""
+        c = float(np.trace(self.mean_c)) / 2.0
+        excess = self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
+        if c <= 0.0 or excess <= 0.0:
+            return math.inf
+        k = np.asarray(gm_average_factor(t_ns, TAU_GRID_S))
+        predicted = c * (1.0 - k)  # decreasing in tau
+        above = np.flatnonzero(predicted >= excess)
+        if above.size == 0:
+            return float(TAU_GRID_S[0])
+        i = int(above[-1])
+        return math.inf if i == TAU_GRID_S.size - 1 else float(TAU_GRID_S[i])
+
+    # -- persistence ----------------------------------------------------------------------------
+    def to_array(self) -> np.ndarray:
+        """A float64 vector of SIZE values (for a store)."""
+        return np.concatenate(
+            [
+                self.anchor_en,
+                [float(self.n)],
+                self.sum_d,
+                self.sum_dd.ravel()[[0, 1, 3]],
+                [self.sum_r],
+                self.sum_c.ravel()[[0, 1, 3]],
+                [self.sum_other],
+                [0.0],
+            ]
+        ).astype(np.float64)
+
+    @classmethod
+    def from_array(cls, a: np.ndarray) -> DriftMoments:
+        a = np.asarray(a, dtype=np.float64)
+        if a.shape != (cls.SIZE,):
+            raise ValueError(f"drift moments need {cls.SIZE} values, got shape {a.shape}")
+        dd = np.array([[a[5], a[6]], [a[6], a[7]]])
+        c = np.array([[a[9], a[10]], [a[10], a[11]]])
+        return cls(a[0:2].copy(), int(a[2]), a[3:5].copy(), dd, float(a[8]), c, float(a[12]))
+
+
+def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray]]) -> float:
+    """The map's GNSS-bias correlation time (s): the median of the informative trees' taus
+    (each item: a tree's moments and its observation times, int64 ns); inf with none."""
+    taus = [m.tau_s(t) for m, t in items if m.informative()]
+    if not taus:
+        return math.inf
+    return float(np.median(np.array(taus)))

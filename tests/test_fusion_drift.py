@@ -1,0 +1,157 @@
+"""The drifting GNSS bias: its averaging factor, the moments a track keeps, the correlation time
+the map reads from its own trees, and honest coverage under RTK-float-like drift."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from edge.fusion import FusionConfig, TreeMap
+from edge.fusion.drift import DriftMoments, gm_average_factor, map_tau_s
+from edge.fusion.synthetic import T0_NS, TrueTree, drive_by, observation
+from edge.fusion.track import Track, sqrtm_psd
+
+CHI2_95_2DOF = 5.991464547107979
+GNSS_TAU_S = 10.0
+
+
+def test_average_factor_is_the_mean_of_the_exponential_kernel():
+    rng = np.random.default_rng(3)
+    t_ns = T0_NS + rng.uniform(0, 40e9, 80).astype(np.int64)
+    d_s = np.abs(t_ns[:, None] - t_ns[None, :]) / 1e9
+    for tau in (0.3, 4.0, 25.0, 1e4):
+        assert gm_average_factor(t_ns, tau) == pytest.approx(np.exp(-d_s / tau).mean(), rel=1e-9)
+    taus = np.array([0.3, 4.0, math.inf])
+    k = gm_average_factor(t_ns, taus)
+    assert k[-1] == 1.0 and k[0] < k[1] < 1.0
+    assert gm_average_factor(t_ns, 1e-3) == pytest.approx(1.0 / t_ns.size, rel=1e-3)
+    # a long span does not overflow: ten hours of 1 Hz samples against a 10 s tau
+    long = T0_NS + np.arange(36_000, dtype=np.int64) * 1_000_000_000
+    assert 0.0 < gm_average_factor(long, 10.0) < 1e-3
+
+
+def _moments(points, r=0.01**2, c=0.1**2, s=0.1**2 + 0.02**2):
+    m = DriftMoments.first(points[0], np.eye(2) * r, np.eye(2) * c, np.eye(2) * s)
+    for z in points[1:]:
+        m.add(z, np.eye(2) * r, np.eye(2) * c, np.eye(2) * s)
+    return m
+
+
+def test_moments_merge_as_if_the_observations_were_one_track_and_survive_an_array():
+    rng = np.random.default_rng(4)
+    a = rng.normal(0, 0.2, (30, 2)) + np.array([1000.0, -2000.0])
+    b = rng.normal(0, 0.2, (20, 2)) + np.array([1000.3, -2000.1])
+    merged = _moments(a)
+    merged.merge(_moments(b))
+    whole = _moments(np.vstack([a, b]))
+    assert merged.n == 50
+    assert merged.scatter == pytest.approx(whole.scatter, rel=1e-9)
+    assert merged.scatter == pytest.approx(np.vstack([a, b]).var(axis=0).mean(), rel=1e-9)
+    np.testing.assert_allclose(merged.mean_c, whole.mean_c)
+    back = DriftMoments.from_array(merged.to_array())
+    assert back.scatter == pytest.approx(merged.scatter) and back.n == merged.n
+    with pytest.raises(ValueError):
+        DriftMoments.from_array(np.zeros(3))
+
+
+def test_a_tree_whose_scatter_is_only_noise_reads_an_infinite_tau():
+    rng = np.random.default_rng(5)
+    t_ns = T0_NS + np.arange(40, dtype=np.int64) * 200_000_000
+    m = _moments(rng.normal(0, 0.01, (40, 2)))  # 1 cm noise, as the random covariance says
+    assert m.informative()
+    assert m.tau_s(t_ns) == math.inf
+    # a bias that is small against the other systematic parts tells nothing about drift
+    quiet = _moments(rng.normal(0, 0.05, (40, 2)), c=0.005**2, s=0.005**2 + 0.02**2)
+    assert not quiet.informative()
+    assert map_tau_s([(quiet, t_ns)]) == math.inf
+
+
+def test_fully_correlated_floor_is_the_squared_mean_sigma():
+    """Systematic errors sigma_i xi with one xi: the mean carries (mean sigma)^2, less than the
+    mean variance when the sigmas differ."""
+    config = FusionConfig(confirm_hits=1)
+    sigmas = [0.5, 1.0, 2.0, 4.0]
+    obs = [
+        observation(T0_NS + k * 10**8, 0.0, 0.0, 30.0, sigma_dbh_random_cm=1.0,
+                    sigma_dbh_systematic_cm=s, sigma_pos_systematic_m=s / 100)
+        for k, s in enumerate(sigmas)
+    ]
+    track = Track.start(1, obs[0], config)
+    for o in obs[1:]:
+        track.update(o, config)
+    floor = track.s_systematic
+    assert floor[2, 2] == pytest.approx(np.mean(sigmas) ** 2)
+    assert floor[2, 2] < np.mean(np.square(sigmas))
+    np.testing.assert_allclose(floor[:2, :2], np.eye(2) * (np.mean(sigmas) / 100) ** 2)
+    a = np.array([[4.0, 1.0], [1.0, 2.0]])
+    root = sqrtm_psd(a)
+    np.testing.assert_allclose(root @ root, a, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def float_drive():
+    """150 trees along a 600 m strip road, RTK-float-like drift (15 cm, tau 10 s)."""
+    rng = np.random.default_rng(20261214)
+    trees = [
+        TrueTree(i + 1, 4.0 * i + rng.uniform(-1.0, 1.0), rng.uniform(-3.0, 3.0),
+                 rng.uniform(10.0, 60.0))
+        for i in range(150)
+    ]
+    drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S)
+    with_drift = TreeMap(FusionConfig())
+    full_floor = TreeMap(FusionConfig())
+    for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
+        with_drift.update(batch, cov)
+        full_floor.update(batch)
+    return trees, with_drift, full_floor
+
+
+def _position_coverage(treemap: TreeMap, trees: list[TrueTree]) -> tuple[float, int]:
+    """(95 % position coverage, number of distinct true trees matched)."""
+    xy = np.array([[t.east_m, t.north_m] for t in trees])
+    hits, matched = [], set()
+    for est in treemap.trees():
+        j = int(np.argmin(np.hypot(xy[:, 0] - est.east_m, xy[:, 1] - est.north_m)))
+        matched.add(j)
+        d = np.array([est.east_m, est.north_m]) - xy[j]
+        hits.append(float(d @ np.linalg.solve(est.cov_en, d)) <= CHI2_95_2DOF)
+    return float(np.mean(hits)), len(matched)
+
+
+def test_drifting_gnss_gives_one_tree_per_stem(float_drive):
+    trees, with_drift, _ = float_drive
+    reported = len(with_drift.trees())
+    _, matched = _position_coverage(with_drift, trees)
+    assert matched == len(trees)
+    assert reported - matched <= 0.01 * len(trees)  # at most 1 % reported twice
+
+
+def test_the_map_reads_the_drift_time_from_its_trees(float_drive):
+    _, with_drift, full_floor = float_drive
+    assert GNSS_TAU_S / 2 <= with_drift.gnss_bias_tau_s() <= GNSS_TAU_S * 2
+    assert full_floor.gnss_bias_tau_s() == math.inf  # no bias covariance given: none read
+
+
+def test_drift_model_gives_honest_position_coverage_where_the_full_floor_is_too_wide(float_drive):
+    trees, with_drift, full_floor = float_drive
+    honest, _ = _position_coverage(with_drift, trees)
+    wide, _ = _position_coverage(full_floor, trees)
+    assert 0.90 <= honest <= 0.98, honest
+    assert wide > 0.98, wide  # a bias taken as constant over a 16 s pass: far too conservative
+
+
+def test_a_track_restored_without_drift_moments_keeps_the_full_floor(float_drive):
+    _, with_drift, _ = float_drive
+    tau = with_drift.gnss_bias_tau_s()
+    track = next(t for t in with_drift.tracks() if t.drift is not None and t.n_obs > 20)
+    averaged = track.floor(tau)
+    drift, track.drift = track.drift, None
+    try:
+        full = track.floor(tau)
+    finally:
+        track.drift = drift
+    np.testing.assert_allclose(full, track.s_systematic)
+    assert np.trace(averaged[:2, :2]) < np.trace(full[:2, :2])
+    assert averaged[2, 2] == full[2, 2]  # DBH does not depend on the GNSS
