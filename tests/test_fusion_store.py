@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from edge.fusion import FusionConfig, TreeMap
-from edge.fusion.store import StoreError, TreeStore
+from edge.fusion.store import StoreError, TreeStore, remove_store
 from edge.fusion.synthetic import forest, scans
 from edge.outputs.inventory import format_inventory, rows_from_trees
 
@@ -148,3 +148,66 @@ def test_a_file_that_is_not_a_store_is_a_clear_error(tmp_path):
         db.execute("INSERT INTO meta VALUES ('schema_version', '999')")
     with pytest.raises(StoreError, match="schema 999"):
         TreeStore(other)
+
+
+def test_remove_store_deletes_the_file_and_its_wal(tmp_path):
+    db = tmp_path / "map.sqlite"
+    treemap = TreeMap()
+    for batch in _batches()[:8]:
+        treemap.update(batch)
+    store = TreeStore(db)
+    store.save(treemap, cursor="c")
+    assert db.exists() and db.with_name("map.sqlite-wal").exists()
+    store.close()
+    remove_store(db)
+    assert not any(tmp_path.iterdir())
+    remove_store(db)  # absent files are fine
+    with TreeStore(db) as fresh:
+        assert fresh.cursor is None and fresh.load().tracks() == []
+
+
+def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
+    from edge.fusion.synthetic import drive_by
+
+    rng = np.random.default_rng(9)
+    drive = drive_by(forest(12, rng, spacing_m=1.5), rng)
+    half = len(drive.batches) // 2
+    straight = TreeMap()
+    for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
+        straight.update(batch, cov)
+    db = tmp_path / "map.sqlite"
+    with TreeStore(db) as store:
+        first = store.load()
+        for batch, cov in zip(drive.batches[:half], drive.gnss_bias_cov_en[:half], strict=True):
+            first.update(batch, cov)
+            store.save(first)
+    with TreeStore(db) as store:
+        resumed = store.load()
+    drifts = [t.drift for t in resumed.tracks()]
+    assert drifts and all(d is not None for d in drifts)
+    for a, b in zip(resumed.tracks(), first.tracks(), strict=True):
+        for field in ("anchor_en", "sum_d", "sum_dd", "sum_c"):
+            assert np.array_equal(getattr(a.drift, field), getattr(b.drift, field))
+        assert (a.drift.n, a.drift.sum_r, a.drift.sum_other) == (
+            b.drift.n,
+            b.drift.sum_r,
+            b.drift.sum_other,
+        )
+    for batch, cov in zip(drive.batches[half:], drive.gnss_bias_cov_en[half:], strict=True):
+        resumed.update(batch, cov)
+    assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
+    assert _csv(resumed) == _csv(straight)
+    # a schema-1 store (no drift column) opens, upgraded; its tracks load without drift moments
+    old = tmp_path / "v1.sqlite"
+    with TreeStore(old) as store:
+        store.save_all(first)
+    with sqlite3.connect(old) as con:
+        con.execute("ALTER TABLE tracks DROP COLUMN drift")
+        con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+    with TreeStore(old) as store:
+        upgraded = store.load()
+        assert [t.track_id for t in upgraded.tracks()] == [t.track_id for t in first.tracks()]
+        assert all(t.drift is None for t in upgraded.tracks())
+        store.save_all(upgraded)
+    with sqlite3.connect(old) as con:
+        assert con.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone() == ("2",)
