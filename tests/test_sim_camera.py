@@ -299,6 +299,102 @@ def test_labels_agree_with_pixels_for_any_pose(forest_frame, yaw, east, pitch) -
         assert iou(lb.box_xyxy, mask_box(frame.instance, lb.tree_id)) >= 0.9
 
 
+# ------------------------------------------------------------------------- stem pre-tests
+PINHOLE = CameraCalibration(640, 400, 400.0, 400.0, 320.0, 200.0, (0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+class CountingRenderer(CameraRenderer):
+    """The renderer, counting the candidate pixels its stems are ray-cast at."""
+
+    n_candidates = 0
+
+    def _cast_stems(self, fb, rot, o, parts):
+        self.n_candidates += sum(int(p[1].size) for p in parts)
+        return super()._cast_stems(fb, rot, o, parts)
+
+
+class UntrimmedRenderer(CountingRenderer):
+    """The same renderer without the stems' conservative pre-tests (the per-row trim to the
+    bounding cylinder and the whole-stem view cull)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._pinhole = False                           # no row trim
+
+    def _stems_in_view(self, idx, R, o):
+        return np.ones(idx.size, bool)
+
+
+@pytest.fixture(scope="module")
+def pinhole_pair(forest: Scene) -> tuple[CountingRenderer, UntrimmedRenderer]:
+    style = RenderStyle.random(np.random.default_rng(5))
+    return (CountingRenderer(forest, PINHOLE, style=style, seed=2),
+            UntrimmedRenderer(forest, PINHOLE, style=style, seed=2))
+
+
+def assert_same_frame(a: RenderedFrame, b: RenderedFrame) -> None:
+    assert np.array_equal(a.instance, b.instance)
+    assert np.array_equal(a.rgb, b.rgb)
+    assert a.labels == b.labels
+
+
+@settings(max_examples=8, deadline=None)
+@given(yaw=st.floats(-180.0, 180.0), east=st.floats(-14.0, 14.0), north=st.floats(-3.0, 3.0),
+       pitch=st.floats(-40.0, 70.0))
+def test_stem_pretests_change_no_pixel(pinhole_pair, yaw, east, north, pitch) -> None:
+    trimmed, full = pinhole_pair
+    sc = trimmed.scene
+    n = sc.lanes_north_m[0] + north
+    eye = np.array([east, n, float(sc.terrain.height(np.array(east), np.array(n))) + 0.9])
+    R = look_pose(eye, yaw, pitch)
+    assert_same_frame(trimmed.render(R, eye, 1), full.render(R, eye, 1))
+
+
+def test_stem_pretests_cut_candidates_and_keep_near_stems(pinhole_pair) -> None:
+    """Close to a leaning, lobed stem (looking along it, across it, and from inside its
+    bounding cylinder's reach) the pre-tests change no pixel, and over a drive they leave out
+    a good part of the candidate pixels."""
+    s1 = stem(1, 0.7, 0.1, dbh_cm=40.0, lean_deg=5.0, lean_az=2.0, lobes=True)
+    s2 = stem(2, 3.0, -1.0, dbh_cm=25.0)
+    sc = scene_of((s1, s2))
+    a = CountingRenderer(sc, PINHOLE, style=NO_FOLIAGE, seed=1)
+    b = UntrimmedRenderer(sc, PINHOLE, style=NO_FOLIAGE, seed=1)
+    eye = np.array([0.0, 0.0, 1.2])
+    for yaw, pitch in ((8.0, 0.0), (8.0, 60.0), (8.0, 85.0), (40.0, -30.0), (-60.0, 20.0),
+                       (180.0, 0.0)):
+        R = look_pose(eye, yaw, pitch)
+        fa, fb = a.render(R, eye, 0), b.render(R, eye, 0)
+        assert_same_frame(fa, fb)
+    near = a.render(look_pose(eye, 8.0, 0.0), eye, 0)
+    assert {lb.tree_id for lb in near.labels} == {1, 2}
+    trimmed, full = pinhole_pair
+    trimmed.n_candidates = full.n_candidates = 0
+    lane = trimmed.scene.lanes_north_m[0]
+    for east in (-10.0, -4.0, 2.0, 8.0):
+        eye = np.array([east, lane, float(trimmed.scene.terrain.height(
+            np.array(east), np.array(lane))) + 0.9])
+        R = look_pose(eye, 90.0, 2.0)
+        assert_same_frame(trimmed.render(R, eye, 0), full.render(R, eye, 0))
+    assert 0 < trimmed.n_candidates < 0.85 * full.n_candidates
+
+
+def test_frame_at_rest_equals_a_full_render(forest: Scene, forest_frame) -> None:
+    """At an unchanged pose the renderer reuses the scene render: the frame must equal what a
+    fresh renderer makes of that frame index, and must not share arrays with the last one."""
+    _, _, R, eye = forest_frame
+    style = RenderStyle.random(np.random.default_rng(8))
+    r = CameraRenderer(forest, PINHOLE, style=style, seed=4)
+    first = r.render(R, eye, 10)
+    first.instance[:] = -1                              # a caller scribbling on its frame
+    again = r.render(R, eye, 11)
+    assert set(r.last_timings_ms) == {"post"}           # the reuse path really ran
+    fresh = CameraRenderer(forest, PINHOLE, style=style, seed=4).render(R, eye, 11)
+    assert_same_frame(again, fresh)
+    assert not np.array_equal(again.rgb, first.rgb)     # new noise and exposure flicker
+    moved = r.render(R, eye + np.array([1e-3, 0.0, 0.0]), 12)
+    assert "stems" in r.last_timings_ms and moved.labels
+
+
 # ------------------------------------------------------------------------- bad input
 def test_bad_input_raises_typed_errors(forest: Scene) -> None:
     with pytest.raises(ValueError, match="calibration"):

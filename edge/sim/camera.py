@@ -19,8 +19,10 @@ rendered along its own undistorted ray, so the image matches ``cv2.projectPoints
 Terrain hits, light, sky and wall colours are cast on a coarse grid (every 8th pixel) and
 upsampled; the ground texture (a mip pyramid sampled with ``cv2.remap``), the wall's silhouette
 and the foliage sprites are resolved at half resolution; logs and stems are ray-cast at full
-resolution, stems near to far only inside the row spans of their bounding-sphere chains, and
-shaded in one vectorised pass over all winning pixels.
+resolution, stems near to far only inside the row spans of their bounding-sphere chains (with
+an undistorted lens trimmed per row to the wedge where the stem's bounding cylinder can be hit;
+stems wholly outside the view are skipped: both pre-tests are conservative, so they change no
+pixel), and shaded in one vectorised pass over all winning pixels.
 
 Modules (``edge.sim.render``): ``style`` (RenderStyle), ``frame`` (output types, JPEG),
 ``lens`` (rays, projection helpers), ``textures`` and ``sprites`` (procedural textures),

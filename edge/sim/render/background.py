@@ -173,7 +173,7 @@ class BackgroundMixin:
         az = np.arctan2(dd[:, 1], dd[:, 0])
         nw = self._wall_trunks.size
         ia = ((az / (2 * math.pi) + 0.5) * nw).astype(np.int64) % nw
-        zg = self._terrain(o[0] + tw * dd[:, 0], o[1] + tw * dd[:, 1])[0]
+        zg = self._height(o[0] + tw * dd[:, 0], o[1] + tw * dd[:, 1])
         hz = o[2] + tw * dd[:, 2] - zg
         nz = self._wall_noise[(np.clip(hz, 0, 30) * 6).astype(np.int64) % 256, ia % 256]
         in_canopy = hz > self._wall_base[ia] + 0.8 * nz

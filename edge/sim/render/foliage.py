@@ -72,6 +72,20 @@ class FoliageMixin:
         shape = np.array([c[4] for c in clumps], np.int64)
         self._fol_tpl = shape * _N_VARIANTS + rng.integers(0, _N_VARIANTS, m)
         self._fol_crown = np.array([c[5] for c in clumps], bool)
+        self._tpl_parts = [self._template_parts(tpl) for tpl in self._templates]
+
+    def _template_parts(self, tpl: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The sun-independent parts of ``_shade_template`` for one sprite template: normals
+        (S, S, 3), ambient light and sun factor (S, S), leaf shading (S, S) and an (S, S, 3)
+        output with coverage and depth offset filled in."""
+        st = self.style
+        nrm = np.ascontiguousarray(tpl[..., 2:5])
+        top = np.clip(-nrm[..., 1] * 0.5 + 0.5, 0.0, 1.0)            # y down: -y is up
+        base = np.empty((*tpl.shape[:2], 3), np.float32)
+        base[..., 1] = tpl[..., 0]
+        base[..., 2] = tpl[..., 1]
+        return (nrm, st.ambient * (0.45 + 0.45 * top), 0.4 + 0.6 * top,
+                np.ascontiguousarray(tpl[..., 5]), base)
 
     def _crown(self, stem: Any, look: _StemLook,
                spacing: float) -> list[tuple[np.ndarray, float, float, np.ndarray, int, bool]]:
@@ -138,7 +152,7 @@ class FoliageMixin:
         shaded = self._shaded_cache.get(key)
         if shaded is None:
             sun_q = np.asarray(key, np.float32) * np.float32(0.04)
-            shaded = [self._shade_template(tpl, sun_q) for tpl in self._templates]
+            shaded = [self._shade_template(parts, sun_q) for parts in self._tpl_parts]
             if len(self._shaded_cache) > 64:
                 self._shaded_cache.clear()
             self._shaded_cache[key] = shaded
@@ -177,16 +191,13 @@ class FoliageMixin:
             cv2.copyTo(col, win8, fb.colour[cy0:cy1, cx0:cx1])       # in place, masked
             cv2.copyTo(t, win8, dsub)
 
-    def _shade_template(self, tpl: np.ndarray, sun_cam: np.ndarray) -> np.ndarray:
-        """Per-frame lit sprite (S, S, 3): light factor, coverage, depth offset."""
-        st = self.style
-        nrm = tpl[..., 2:5]
+    def _shade_template(self, parts: tuple[np.ndarray, ...], sun_cam: np.ndarray) -> np.ndarray:
+        """Per-frame lit sprite (S, S, 3): light factor, coverage, depth offset; ``parts``
+        from ``_template_parts``."""
+        nrm, amb, sun_fac, shade, base = parts
         lam = np.clip(_xf(nrm, sun_cam[None, :])[..., 0], 0.0, None)
-        top = np.clip(-nrm[..., 1] * 0.5 + 0.5, 0.0, 1.0)            # y down: -y is up
-        light = (st.ambient * (0.45 + 0.45 * top) + st.sun_strength * lam * (0.4 + 0.6 * top))
-        light = light * tpl[..., 5]
-        out = np.empty((*tpl.shape[:2], 3), np.float32)
+        light = amb + self.style.sun_strength * lam * sun_fac
+        light *= shade
+        out = base.copy()
         out[..., 0] = light
-        out[..., 1] = tpl[..., 0]
-        out[..., 2] = tpl[..., 1]
         return out

@@ -51,6 +51,8 @@ noise draws (same seed, same pixels).
         self._init_foliage(rng)
         self._init_lightmap()
         self._init_post(rng)
+        # (pose key, pre-exposure colour, instance ids, labels) of the last rendered frame
+        self._still: tuple[bytes, np.ndarray, np.ndarray, list[StemLabel]] | None = None
 
     def _init_rays(self) -> None:
         (self._rays_cam, self._rays_half, self._rays_quarter, self._r_valid, self._fov_max,
@@ -99,7 +101,9 @@ noise draws (same seed, same pixels).
 
         ``R_site_cam`` (3, 3) maps optical-frame vectors (x right, y down, z forward) to site
         ENU; ``t_site_cam`` (3,) is the camera centre in site ENU metres; ``frame_index`` seeds
-        the per-frame sensor noise and exposure flicker.
+        the per-frame sensor noise and exposure flicker. A frame at exactly the last frame's
+        pose (a vehicle at rest) reuses that frame's scene render and redoes only the
+        exposure and noise: the same pixels as a full render, several times faster.
         """
         R = np.asarray(R_site_cam, np.float64).reshape(3, 3)
         o = np.asarray(t_site_cam, np.float64).reshape(3)
@@ -113,6 +117,15 @@ noise draws (same seed, same pixels).
             clock.append(time.process_time())
             timings[name] = (clock[-1] - clock[-2]) * 1e3
 
+        key = R.tobytes() + o.tobytes()
+        if self._still is not None and self._still[0] == key:
+            # the same pose as the last frame (a vehicle at rest): the scene renders to the
+            # same pre-exposure image, so only the per-frame exposure and noise are redone
+            _, colour, instance, labels = self._still
+            rgb = self._post(colour, frame_index)
+            lap("post")
+            self.last_timings_ms = timings
+            return RenderedFrame(rgb=rgb, instance=instance.copy(), labels=list(labels))
         rot = R.astype(np.float32)                         # d_site = _xf(d_cam, rot)
         half = self._background(rot, o)
         lap("background")
@@ -130,7 +143,8 @@ noise draws (same seed, same pixels).
         labels = self._labels(full.instance, stem_boxes, o)
         lap("labels")
         self.last_timings_ms = timings
-        return RenderedFrame(rgb=rgb, instance=full.instance, labels=labels)
+        self._still = (key, full.colour, full.instance, labels)
+        return RenderedFrame(rgb=rgb, instance=full.instance.copy(), labels=list(labels))
 
     def _post(self, colour: np.ndarray, frame_index: int) -> np.ndarray:
         """Stateless auto-exposure, exposure bias, white balance, vignette, blur and noise."""

@@ -16,6 +16,7 @@ from edge.sim.render.common import (
     _STEM_SPHERES,
     _Buffer,
     _RadiusTable,
+    _rows_view,
     _StemLook,
     _take_rows,
 )
@@ -66,6 +67,16 @@ class StemsMixin:
             self._sph_r[i] = np.sqrt(r_seg ** 2 + (0.5 * step) ** 2)
             self._sph_rc[i] = r_seg
         self._init_stem_arrays()
+        first = self._stem_bases[:, None, :] + self._sph_s[:, :1, None] * self._st_axis[:, None]
+        last = self._stem_bases[:, None, :] + self._sph_s[:, -1:, None] * self._st_axis[:, None]
+        self._st_ball_c = 0.5 * (first[:, 0] + last[:, 0])  # a ball around each sphere chain
+        self._st_ball_r = (0.5 * np.abs(self._sph_s[:, -1] - self._sph_s[:, 0])
+                           + self._sph_r.max(axis=1, initial=0.0)) * 1.001 + 1e-6
+        self._pinhole = not np.any(self._dist != 0.0)    # rows of pixels are planes of rays
+        self._ray_norm_max = float(np.sqrt(1.0 + ((max(self.calib.cx, self._w - self.calib.cx)
+                                                   + 1.0) / self.calib.fx) ** 2
+                                           + ((max(self.calib.cy, self._h - self.calib.cy)
+                                               + 1.0) / self.calib.fy) ** 2))
 
     def _init_stem_arrays(self) -> None:
         """Per-stem parameters as arrays (scene order) and all radius tables and bark mips
@@ -95,17 +106,18 @@ class StemsMixin:
     def _draw_stems(self, fb: _Buffer, rot: np.ndarray, o: np.ndarray,
                     R: np.ndarray) -> dict[int, tuple[int, int, int, int]]:
         """Ray-cast the stems near to far, each only inside the union of the screen boxes of
-        its bounding-sphere chain; returns the drawn stems' boxes by tree_id."""
+        its bounding-sphere chain (per row; with an undistorted lens trimmed to what may meet
+        its bounding cylinder); returns the drawn stems' boxes by tree_id."""
         stems = self.scene.stems
         if not stems:
             return {}
-        looks = self._looks
         bases = self._stem_bases
         rng_2d = np.hypot(bases[:, 0] - o[0], bases[:, 1] - o[1])
         keep = np.flatnonzero(rng_2d < self._max_range)
+        keep = keep[self._stems_in_view(keep, R, o)]
         if keep.size == 0:
             return {}
-        axes = np.stack([looks[i].axis_dir for i in keep])
+        axes = self._st_axis[keep]
         centres = bases[keep][:, None, :] + self._sph_s[keep][..., None] * axes[:, None, :]
         radii = self._sph_r[keep]
         r_cyl = self._sph_rc[keep]
@@ -113,11 +125,23 @@ class StemsMixin:
         sb, unsure = self._proj_boxes(centres.reshape(m * k, 1, 3), radii.reshape(m * k, 1), R, o)
         sb = self._clip_boxes(sb).reshape(m, k, 4)
         unsure = unsure.reshape(m, k)
+        good = (sb[..., 2] > sb[..., 0]) & (sb[..., 3] > sb[..., 1]) & ~unsure
+        tiles: dict[int, np.ndarray | None] = {}     # stems whose unsure spheres may show
+        for j in np.flatnonzero(unsure.any(axis=1)).tolist():
+            hit = self._tile_hits(centres[j][unsure[j]], radii[j][unsure[j]], R, o)
+            if hit is None or hit.any():
+                tiles[j] = hit
+        tiled = np.zeros(m, bool)
+        tiled[list(tiles)] = True
+        spans = self._row_spans(sb, good & ~tiled[:, None], r_cyl, axes, bases[keep], o, R)
         parts = []
         for j in np.argsort(rng_2d[keep]):                   # near to far
             i = int(keep[j])
-            flat, r_pix, box = self._stem_pixels(sb[j], unsure[j], centres[j], radii[j],
-                                                 r_cyl[j], looks[i].r_bound, R, o)
+            if tiled[j]:
+                flat, r_pix, box = self._tile_pixels(sb[j][good[j]], tiles[int(j)],
+                                                     self._looks[i].r_bound)
+            else:
+                flat, r_pix, box = spans[j]
             if flat is not None and flat.size:
                 parts.append((i, flat, r_pix, box))
         if not parts:
@@ -125,30 +149,25 @@ class StemsMixin:
         won = self._cast_stems(fb, rot, o, parts)
         return {int(self._st_id[parts[k][0]]): parts[k][3] for k in won}
 
-    def _stem_pixels(self, boxes: np.ndarray, unsure: np.ndarray, centres: np.ndarray,
-                     radii: np.ndarray, r_cyl: np.ndarray, r_bound: float, R: np.ndarray,
-                     o: np.ndarray) -> tuple[Any, Any, tuple[int, int, int, int]]:
-        """Flat pixel indices (full image) that one stem may cover, a bound (m) of its outline
-        radius at each of them, and their bounding box.
+    def _stems_in_view(self, idx: np.ndarray, R: np.ndarray, o: np.ndarray) -> np.ndarray:
+        """Which stems ``idx`` may show in the image: a sphere around each stem's whole
+        sphere chain is in front of the camera and within the widest ray angle (a stem that
+        fails cannot be hit by any pixel ray, so dropping it changes no pixel)."""
+        ctr, rad = self._st_ball_c[idx], self._st_ball_r[idx]
+        pc = (ctr - o) @ R
+        dist = np.linalg.norm(pc, axis=1)
+        off_axis = np.arccos(np.clip(pc[:, 2] / np.maximum(dist, 1e-9), -1.0, 1.0))
+        ang_r = np.arcsin(np.clip(rad / np.maximum(dist, 1e-9), 0.0, 1.0))
+        out = (dist > rad) & (off_axis - ang_r > self._fov_max)
+        return ~(out | (pc[:, 2] + rad < _NEAR_M))
 
-        Without unsure spheres: per image row, the hull of the boxes of the spheres that cover
-        the row, with the largest radius bound of those spheres (a pixel where the stem is hit
-        at some height lies in the box of the sphere around that height). With unsure spheres:
-        the union of the boxes and the tiles they may cover, with the stem's radius bound.
-        """
-        good = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1]) & ~unsure
-        if not (good.any() or unsure.any()):
-            return None, None, (0, 0, 0, 0)
-        tiles = None
-        if unsure.any():
-            hit = self._tile_hits(centres[unsure], radii[unsure], R, o)
-            if hit is None or hit.any():
-                tiles = self._tile_mask(hit)
-        bx = boxes[good]
-        if tiles is None:
-            if bx.shape[0] == 0:
-                return None, None, (0, 0, 0, 0)
-            return self._row_spans(bx, r_cyl[good])
+    def _tile_pixels(self, bx: np.ndarray, hit: np.ndarray | None, r_bound: float
+                     ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
+        """Flat pixel indices (full image) that a stem with unsure spheres (spheres whose box
+        cannot be projected) may cover: the union of its good sphere boxes ``bx`` (B, 4) and
+        the tiles ``hit`` (``_tile_hits``) its unsure spheres may cover, with the stem's
+        radius bound at each, and their bounding box."""
+        tiles = self._tile_mask(hit)
         ys, xs = np.nonzero(tiles.any(axis=1))[0], np.nonzero(tiles.any(axis=0))[0]
         hull = np.concatenate([bx, [[xs[0], ys[0], xs[-1] + 1, ys[-1] + 1]]])
         x0, y0 = int(hull[:, 0].min()), int(hull[:, 1].min())
@@ -160,26 +179,117 @@ class StemsMixin:
         flat = (ys + y0) * self._w + (xs + x0)
         return flat, np.full(flat.size, r_bound, np.float32), (x0, y0, x1, y1)
 
-    def _row_spans(self, bx: np.ndarray, r_box: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int, int]]:
-        """Per-row hulls of boxes (B, 4) as flat pixel indices, with the largest ``r_box`` of
-        the boxes covering each row, and the boxes' bounding box."""
-        y0, y1 = int(bx[:, 1].min()), int(bx[:, 3].max())
+    def _row_spans(self, sb: np.ndarray, good: np.ndarray, r_cyl: np.ndarray, axes: np.ndarray,
+                   bases: np.ndarray, o: np.ndarray, R: np.ndarray
+                   ) -> list[tuple[Any, Any, tuple[int, int, int, int]]]:
+        """Candidate pixels of M stems at once from their sphere boxes ``sb`` (M, K, 4) where
+        ``good`` (M, K): per stem and image row, the hull of the boxes of the spheres that
+        cover the row, with the largest outline-radius bound ``r_cyl`` (M, K) of those
+        spheres (a pixel where the stem is hit at some height lies in the box of the sphere
+        around that height); with an undistorted lens trimmed to what may meet the bounding
+        cylinder of that radius (``_trim_rows``). Returns per stem (flat pixel indices in
+        row-major order, radius bound at each, the boxes' bounding box), or (None, None, _)
+        without good boxes."""
+        m = sb.shape[0]
+        h, w = self._h, self._w
+        out: list[tuple[Any, Any, tuple[int, int, int, int]]] = [(None, None, (0, 0, 0, 0))] * m
+        jj, ii = np.nonzero(good)
+        if jj.size == 0:
+            return out
+        bx = sb[jj, ii]
         n_rows = bx[:, 3] - bx[:, 1]
         owner = np.repeat(np.arange(bx.shape[0]), n_rows)
         start = np.repeat(np.cumsum(n_rows) - n_rows, n_rows)
-        row = bx[owner, 1] + (np.arange(owner.size) - start) - y0
-        lo = np.full(y1 - y0, self._w, np.int64)
-        hi = np.zeros(y1 - y0, np.int64)
-        rr = np.zeros(y1 - y0, np.float32)
-        np.minimum.at(lo, row, bx[owner, 0])
-        np.maximum.at(hi, row, bx[owner, 2])
-        np.maximum.at(rr, row, r_box[owner].astype(np.float32))
-        n = np.maximum(hi - lo, 0)
-        first = (np.arange(y0, y1) * self._w + lo) - (np.cumsum(n) - n)
+        key = (jj * h + bx[:, 1])[owner] + (np.arange(owner.size) - start)   # stem x row
+        lo = np.full(m * h, w, np.int64)
+        hi = np.zeros(m * h, np.int64)
+        rr = np.zeros(m * h, np.float32)
+        np.minimum.at(lo, key, bx[owner, 0])
+        np.maximum.at(hi, key, bx[owner, 2])
+        np.maximum.at(rr, key, r_cyl[jj, ii].astype(np.float32)[owner])
+        sel = np.flatnonzero(hi > lo)                        # (stem, row) pairs with pixels
+        stem, row = sel // h, sel % h
+        lo, hi, rr = lo[sel], hi[sel], rr[sel]
+        if self._pinhole:
+            # each stem's frame across its axis in the camera frame: e1 from the axis towards
+            # the camera, e2 = u x e1, and the camera's distance from the axis
+            wv = o[None, :] - bases
+            wp = wv - np.einsum("ij,ij->i", wv, axes)[:, None] * axes
+            dist = np.linalg.norm(wp, axis=1)
+            e1 = wp / np.maximum(dist, 1e-12)[:, None]
+            e2 = np.cross(axes, e1)
+            lo, hi = self._trim_rows(row, lo, hi, rr.astype(np.float64), (e1 @ R)[stem],
+                                     (e2 @ R)[stem], dist[stem])
+        n = hi - lo
+        first = (row * w + lo) - (np.cumsum(n) - n)
         flat = np.repeat(first, n) + np.arange(int(n.sum()))
-        box = (int(bx[:, 0].min()), y0, int(bx[:, 2].max()), y1)
-        return flat, np.repeat(rr, n), box
+        r_pix = np.repeat(rr, n)
+        ends = np.cumsum(np.bincount(stem, n, m).astype(np.int64))
+        big = np.iinfo(np.int64).max
+        x0 = np.where(good, sb[..., 0], big).min(axis=1)
+        y0 = np.where(good, sb[..., 1], big).min(axis=1)
+        x1 = np.where(good, sb[..., 2], -1).max(axis=1)
+        y1 = np.where(good, sb[..., 3], -1).max(axis=1)
+        for j in np.flatnonzero(good.any(axis=1)).tolist():
+            a, b = (int(ends[j - 1]) if j else 0), int(ends[j])
+            out[j] = (flat[a:b], r_pix[a:b], (int(x0[j]), int(y0[j]), int(x1[j]), int(y1[j])))
+        return out
+
+    def _trim_rows(self, v: np.ndarray, lo: np.ndarray, hi: np.ndarray, r: np.ndarray,
+                   e1c: np.ndarray, e2c: np.ndarray, dist: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel spans [lo, hi) of image rows ``v`` (N,) (undistorted lens only) trimmed at
+        both ends to what may pass ``_cast_stems``' bounding-cylinder test (radius ``r`` (N,)
+        m) with a hit in front of the camera; ``e1c``, ``e2c`` (N, 3) and ``dist`` (N,) m
+        give each row's stem (see ``_row_spans``). Returns the trimmed spans (hi >= lo).
+
+        Across the axis a ray d meets the cylinder iff |d.e2| sqrt(c0 - r^2) < |d.e1| r (c0 =
+        dist^2): between two planes through the camera, with unit normals n1, n2; the hit is
+        in front only if d.e1 < 0. Along a row of a pinhole camera n.d is linear in u, so the
+        pixels where both n1.d and n2.d exceed a margin (of the same sign), or d.e1 does, form
+        intervals; they are cut off the span's ends. The margin (2 mrad on unit rays) covers
+        the float32 rounding of the per-pixel test, so a cut pixel would have produced no hit.
+        """
+        cal = self.calib
+        m = 2e-3 * self._ray_norm_max                     # n.d > m |d| for every pixel ray
+        live = dist > 1e-6
+        inv = 1.0 / np.where(live, dist, 1.0)
+        s = np.sqrt(np.maximum(dist * dist - r * r, 0.0)) * inv
+        rn = r * inv
+        yv = (v - cal.cy) / cal.fy
+        lo_f, hi_f = lo.astype(np.float64), hi.astype(np.float64)
+
+        def cut(nrm: np.ndarray, sign: float) -> tuple[np.ndarray, np.ndarray]:
+            """Open u-interval per row where sign * nrm.d > m."""
+            beta = nrm[:, 0] * (sign / cal.fx)
+            alpha = (nrm[:, 2] - nrm[:, 0] * (cal.cx / cal.fx) + nrm[:, 1] * yv) * sign
+            with np.errstate(divide="ignore", invalid="ignore"):
+                root = (m - alpha) / beta
+            inside = alpha > m                            # beta == 0: all or nothing
+            c = np.where(beta > 0, root, np.where((beta < 0) | inside, -np.inf, np.inf))
+            d = np.where(beta < 0, root, np.where((beta > 0) | inside, np.inf, -np.inf))
+            return c, d
+
+        n1 = s[:, None] * e2c - rn[:, None] * e1c
+        n2 = s[:, None] * e2c + rn[:, None] * e1c
+        spans = []
+        for sign in (1.0, -1.0):                           # both beyond the planes' margin
+            c1, d1 = cut(n1, sign)
+            c2, d2 = cut(n2, sign)
+            spans.append((np.maximum(c1, c2), np.minimum(d1, d2)))
+        spans.append(cut(e1c, 1.0))                        # hits behind the camera
+        for c, d in spans:
+            # the pixels u with c < u < d are cut when they reach an end of the span
+            first_in = np.clip(np.floor(c + 0.01) + 1.0, -1.0, self._w + 1.0)
+            last_in = np.clip(np.ceil(d - 0.01) - 1.0, -2.0, self._w + 0.0)
+            ok = live & (first_in <= last_in)
+            left = ok & (first_in <= lo_f) & (last_in >= lo_f)
+            right = ok & (last_in >= hi_f - 1) & (first_in <= hi_f - 1)
+            all_cut = left & right
+            lo_f = np.where(left, last_in + 1.0, lo_f)
+            hi_f = np.where(right & ~left, first_in, hi_f)
+            hi_f = np.where(all_cut, lo_f, hi_f)
+        return lo_f.astype(np.int64), np.maximum(hi_f, lo_f).astype(np.int64)
 
     def _cast_stems(self, fb: _Buffer, rot: np.ndarray, o: np.ndarray,
                     parts: list[tuple[int, np.ndarray, np.ndarray, Any]]) -> np.ndarray:
@@ -264,7 +374,9 @@ class StemsMixin:
         col = self._bark_colours(ids[ph], ph, theta, hgt, t_hit)
         p = o.astype(np.float32) + t_hit[:, None] * dd
         col *= self._light(p, nrm, dd, ground=False)[:, None]
-        fb.write_flat(out, t_hit, self._haze(col, t_hit, hgt), 0)
+        # the depth at ``out`` already holds t_hit (written in the loop above)
+        shaded = np.ascontiguousarray(self._haze(col, t_hit, hgt), np.float32)
+        _rows_view(fb.colour)[out] = _rows_view(shaded)
         fb.instance.reshape(-1)[out] = self._st_id[ids[ph]]
         return np.unique(ph)
 
@@ -301,9 +413,11 @@ class StemsMixin:
         th, tw = _BARK_TILE
         sc = self.style.bark_texture_scale
         cu = ((theta * np.float32(1 / (2 * math.pi)) + np.float32(0.5)) * self._st_wrap[sid]
-              * tw).astype(np.int32) % tw
+              * tw).astype(np.int32)
+        cu &= tw - 1                                  # == % tw (a power of two), cheaper
         cv = (np.maximum(hgt, 0.0) * np.float32(th / (_BARK_TILE_M[0] * sc))
-              ).astype(np.int32) % th
+              ).astype(np.int32)
+        cv &= th - 1
         texel_m = _BARK_TILE_M[0] * sc / th
         n_part = int(part.max()) + 1
         mean_t = np.bincount(part, t, n_part) / np.maximum(np.bincount(part, None, n_part), 1)

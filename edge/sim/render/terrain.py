@@ -68,6 +68,7 @@ class TerrainMixin:
             raster = np.stack([hgt, -nrm[..., 0] / nrm[..., 2], -nrm[..., 1] / nrm[..., 2]],
                               axis=-1)
         self._ter_raster = np.ascontiguousarray(raster.astype(np.float32))
+        self._ter_height = np.ascontiguousarray(self._ter_raster[..., 0])   # for _height
         self._max_slope = float(np.hypot(raster[..., 1], raster[..., 2]).max()) + 0.02
         self._z_max = float(raster[..., 0].max()) + 0.1
         self._ter_origin = (float(e0), float(n0))
@@ -80,6 +81,13 @@ class TerrainMixin:
         out = _sample(self._ter_raster, (np.asarray(e) - e0) / self._ter_res,
                       (np.asarray(n) - n0) / self._ter_res, cv2.BORDER_REPLICATE)
         return out[:, 0], out[:, 1], out[:, 2]
+
+    def _height(self, e: np.ndarray, n: np.ndarray) -> np.ndarray:
+        """Ground height (m) at site (e, n) from the raster: ``_terrain(e, n)[0]`` exactly
+        (cv2 interpolates each channel alike), ~2x cheaper."""
+        e0, n0 = self._ter_origin
+        return _sample(self._ter_height, (np.asarray(e) - e0) / self._ter_res,
+                       (np.asarray(n) - n0) / self._ter_res, cv2.BORDER_REPLICATE)[:, 0]
 
     def _ground_hit(self, d: np.ndarray, o: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Ray-terrain intersection: distance (N,) m and a hit flag; tangent plane + Newton."""
@@ -106,7 +114,7 @@ class TerrainMixin:
         ok = np.abs(g) < 0.02 + 0.0005 * t
         for frac in (0.3, 0.6, 0.85):           # no earlier crossing (Newton found a far root)
             tf = t * frac
-            hz = self._terrain(o[0] + tf * dd[:, 0], o[1] + tf * dd[:, 1])[0]
+            hz = self._height(o[0] + tf * dd[:, 0], o[1] + tf * dd[:, 1])
             ok &= o[2] + tf * dd[:, 2] - hz > 0
         t_out[idx] = t
         hit[idx] = ok
@@ -129,7 +137,7 @@ class TerrainMixin:
         dd = d[idx]
         steps = np.geomspace(0.3, 400.0, 20).astype(np.float32)
         prev_t = np.zeros(idx.size, np.float32)
-        hz0 = self._terrain(np.array([o[0]]), np.array([o[1]]))[0][0]
+        hz0 = self._height(np.array([o[0]]), np.array([o[1]]))[0]
         prev_g = np.full(idx.size, o[2] - hz0, np.float32)
         lo = np.full(idx.size, np.nan, np.float32)
         hi = np.full(idx.size, np.nan, np.float32)
@@ -144,7 +152,7 @@ class TerrainMixin:
             k = np.flatnonzero(open_)
             if k.size == 0:
                 break
-            hz = self._terrain(o[0] + ts * dd[k, 0], o[1] + ts * dd[k, 1])[0]
+            hz = self._height(o[0] + ts * dd[k, 0], o[1] + ts * dd[k, 1])
             g = o[2] + ts * dd[k, 2] - hz
             cross = (g <= 0) & (prev_g[k] > 0)
             kc = k[cross]
@@ -158,7 +166,7 @@ class TerrainMixin:
         a, b = lo[k], hi[k]
         for _ in range(9):
             m = 0.5 * (a + b)
-            g = o[2] + m * dd[k, 2] - self._terrain(o[0] + m * dd[k, 0], o[1] + m * dd[k, 1])[0]
+            g = o[2] + m * dd[k, 2] - self._height(o[0] + m * dd[k, 0], o[1] + m * dd[k, 1])
             a = np.where(g > 0, m, a)
             b = np.where(g > 0, b, m)
         t_out[idx[k]] = 0.5 * (a + b)
@@ -180,9 +188,13 @@ class TerrainMixin:
         """Fraction of the sun reaching points p (N, 3) through the canopy (0..1)."""
         sun = self._sun
         lift = np.clip(18.0 - (p[:, 2] - self._z_ref), 0.0, None) / max(float(sun[2]), 0.1)
-        du = ((p[:, 0] + sun[0] * lift) * 10.0).astype(np.int64) % 512
-        dv = ((p[:, 1] + sun[1] * lift) * 10.0).astype(np.int64) % 512
-        return self._dapple_lit[dv, du]
+        du = ((p[:, 0] + sun[0] * lift) * 10.0).astype(np.int64)
+        dv = ((p[:, 1] + sun[1] * lift) * 10.0).astype(np.int64)
+        du &= 511                                     # == % 512 (floor modulo), cheaper
+        dv &= 511
+        dv <<= 9
+        dv += du
+        return np.take(self._dapple_lit.reshape(-1), dv)      # [dv, du] of the 512 x 512 map
 
     def _light(self, p: np.ndarray, nn: np.ndarray, d: np.ndarray, *, ground: bool) -> np.ndarray:
         """Light factor (N,) at surface points p with unit normals nn, seen along rays d."""
