@@ -25,6 +25,9 @@ COMMANDS = (
     "evaluate",
     "report",
     "bench",
+    "detect",
+    "model",
+    "run",
 )
 
 

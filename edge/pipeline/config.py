@@ -10,10 +10,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edge.config import RecordingConfig, ReplayConfig, SiteConfig
+from edge.daemon.config import DaemonConfig
 from edge.fusion.config import FusionConfig
 from edge.measure.config import MeasureConfig
+from edge.mesh.config import MeshConfig
 from edge.perception.ground import GroundConfig
 from edge.perception.lidar_stems import LidarStemConfig
+from edge.pipeline.camera import CameraPathConfig
 from edge.pipeline.lidar import LidarConfig
 from edge.tomlconf import from_mapping, load_toml, parse_toml, to_toml
 
@@ -39,6 +42,9 @@ class EdgeConfig:
     pose: PoseConfig = field(default_factory=PoseConfig)
     measure: MeasureConfig = field(default_factory=MeasureConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    daemon: DaemonConfig = field(default_factory=DaemonConfig)
+    camera: CameraPathConfig = field(default_factory=CameraPathConfig)
 
     def to_toml(self) -> str:
         return to_toml(self)

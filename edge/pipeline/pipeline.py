@@ -2,9 +2,13 @@
 message, the same object in a replay and in the live daemon.
 
 LiDAR packets -> rotations -> deskewed scans (pose from GNSS/heading/IMU) -> windows -> stem
-candidates (LiDAR-only finder) -> breast-height measurement with its uncertainty budget ->
-per-tree fusion. NMEA and Xbus messages feed the pose track; camera frames are counted until the
-camera path lands.
+candidates -> breast-height measurement with its uncertainty budget -> per-tree fusion. NMEA and
+Xbus messages feed the pose track. Stem candidates: with the camera path on, a window with a
+frame within ``camera.max_frame_age_s`` of its mid time takes the stems its detections select
+(LiDAR-camera association) and the LiDAR-only finder's stems that no detection covers (outside
+the camera's view; inside it too unless ``camera.keep_lidar_in_view`` is false); a window
+without one uses the LiDAR-only finder alone (counted: windows_camera, windows_lidar_only,
+candidates_camera, candidates_lidar). With the camera path off, camera frames are only counted.
 """
 
 from __future__ import annotations
@@ -23,15 +27,25 @@ from drivers.messages import (
     RawMessage,
     XbusMessage,
 )
+from edge.errors import InputError
 from edge.fusion.treemap import TreeMap
 from edge.measure.stem import measure_stem
 from edge.measure.types import Rejection, StemObservation, StemPoints
+from edge.perception.association import (
+    CameraCandidate,
+    CameraView,
+    associate,
+    lidar_outside_camera,
+)
+from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
 from edge.perception.lidar_stems import find_stems
+from edge.pipeline.camera import CameraIntake, FrameDetections, load_detector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
 from edge.pose import PoseTrack, SiteFrame
+from edge.pose.time_offset import GyroLog
 from edge.rig import Rig
 
 log = logging.getLogger(__name__)
@@ -46,7 +60,10 @@ class Pipeline:
         config: EdgeConfig | None = None,
         *,
         site_origin: tuple[float, float, float] | None = None,
+        detector: Detector | None = None,
     ) -> None:
+        """``detector``: the camera path's stem detector (default: the ONNX model that
+        ``config.camera.model`` names), used when ``config.camera.enabled``."""
         self.rig = rig
         self.config = config or EdgeConfig()
         c = self.config
@@ -54,12 +71,30 @@ class Pipeline:
         self.ground = GroundMap(c.ground)
         self.gnss = GnssIntake(self.track, site_origin)
         self.imu = ImuIntake(self.track)
+        self.gyro = GyroLog()  # yaw rates for the GNSS-IMU time alignment check
         self.lidar = LidarIntake(rig.lidar, self.track, self.ground, c.lidar)
         self.tree_map = TreeMap(c.fusion)
         self.counters: Counter[str] = Counter()
         self.rejections: Counter[str] = Counter()
         self.observations: list[StemObservation] = []
         self.timings: Counter[str] = Counter()
+        #: measurement windows completed, the last one's end (int64 ns), and how many windows a
+        #: restored map already holds (passed over: see edge.pipeline.checkpoint)
+        self.windows = 0
+        self.window_t_ns: int | None = None
+        self.resume_windows = 0
+        self.camera: CameraIntake | None = None
+        if c.camera.enabled:
+            if rig.camera is None:
+                raise InputError(
+                    "camera path on, but the rig has no [camera] section (its mount and "
+                    "intrinsics); add one to rig.toml or use --camera off"
+                )
+            self.camera = CameraIntake(
+                c.camera,
+                detector or load_detector(c.camera),
+                (rig.camera.width, rig.camera.height),
+            )
 
     @property
     def site(self) -> SiteFrame | None:
@@ -79,6 +114,9 @@ class Pipeline:
                 self.gnss.push(msg)
             case XbusMessage():
                 self.imu.push(msg)
+                self.gyro.push(msg)
+            case CameraFrame() if self.camera is not None:
+                self.camera.push(msg)
             case CameraFrame():
                 self.counters["camera_frames_unused"] += 1
 
@@ -86,23 +124,58 @@ class Pipeline:
         self.gnss.flush()
         for window in self.lidar.flush():
             self._process(window)
+        if self.camera is not None:
+            self.camera.finish()
+            self.timings.update(self.camera.timings)  # camera_decode, camera_detect (s)
+
+    def resume(self, tree_map: TreeMap, windows: int) -> None:
+        """Continue from a checkpoint: ``tree_map`` holds the first ``windows`` windows, which a
+        replay from the start passes over (neither measured nor fused again)."""
+        self.tree_map = tree_map
+        self.resume_windows = windows
 
     def _process(self, window: Window) -> None:
+        self.windows += 1
+        self.window_t_ns = window.t_last_ns
+        if self.windows <= self.resume_windows:
+            return  # fused before the restart: in the restored map (edge.pipeline.checkpoint)
         start = time.perf_counter()
         gz = self.ground.heights(window.xyz[:, 0], window.xyz[:, 1])
         candidates = find_stems(
             window.xyz, window.sensor_xyz, gz, self.config.stems, self.rejections
         )
         self.timings["stems"] += time.perf_counter() - start
-        self.counters["candidates"] += len(candidates)
-        if not candidates:
+        image: list[CameraCandidate] = []
+        frame = None
+        if self.camera is not None:
+            frame = self.camera.detections_for(window.t_mid_ns)
+        view = self._camera_view(frame) if frame is not None else None
+        if view is not None:
+            start = time.perf_counter()
+            a = self.config.camera.association
+            image = associate(window.xyz, window.sensor_xyz, gz, view, frame.detections, a,
+                              self.rejections, mask_scale=frame.scale, lidar_stems=candidates,
+                              stem_config=self.config.stems)
+            candidates = lidar_outside_camera(
+                view, image, candidates, a,
+                keep_in_view=self.config.camera.keep_lidar_in_view, counters=self.counters,
+            )
+            self.timings["association"] += time.perf_counter() - start
+            self.counters["windows_camera"] += 1
+        else:
+            self.counters["windows_lidar_only"] += 1
+        self.counters["candidates"] += len(candidates) + len(image)
+        self.counters["candidates_lidar"] += len(candidates)
+        self.counters["candidates_camera"] += len(image)
+        if not candidates and not image:
             return
         start = time.perf_counter()
         pose = self.track.at(np.array([window.t_mid_ns]))
         cov = pose.cov_en[0]
         lidar = self.rig.lidar
         found: list[StemObservation] = []
-        for cand in candidates:
+        for cand in [*candidates, *image]:
+            from_camera = isinstance(cand, CameraCandidate)
             points = StemPoints(
                 t_ns=window.t_mid_ns,
                 xyz=window.xyz[cand.index],
@@ -115,10 +188,10 @@ class Pipeline:
                 angle_sigma_rad=self.config.pose.angle_sigma_rad,
                 extrinsic_sigma_xyz_m=lidar.sigma_xyz_m,
                 extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
-                seg_uncertainty=0.0,
-                detection_score=1.0,
-                box_size_px=None,
-                source="lidar",
+                seg_uncertainty=cand.seg_uncertainty if from_camera else 0.0,
+                detection_score=cand.detection_score if from_camera else 1.0,
+                box_size_px=cand.box_size_px if from_camera else None,
+                source="camera" if from_camera else "lidar",
                 sweep=window.sweep[cand.index],
             )
             result = measure_stem(points, self.config.measure)
@@ -130,5 +203,19 @@ class Pipeline:
         start = time.perf_counter()
         self.observations += found
         self.counters["observations"] += len(found)
-        self.tree_map.update(found)
+        self.tree_map.update(found, cov * self.config.pose.gnss_bias_fraction)
         self.timings["fusion"] += time.perf_counter() - start
+
+    def _camera_view(self, frame: FrameDetections) -> CameraView | None:
+        """The camera's pose in the site frame at the frame's exposure middle; None (counted as
+        ``camera_frame_no_pose``) where the pose track does not cover it."""
+        pose = self.track.at(np.array([frame.t_ns]))
+        if not pose.valid[0]:
+            self.counters["camera_frame_no_pose"] += 1
+            return None
+        cam = self.rig.camera
+        assert cam is not None  # checked when the camera path was built
+        return CameraView.from_poses(
+            frame.t_ns, pose.R_site_base[0], pose.p_site_base[0], cam.rotation(),
+            np.asarray(cam.xyz, float), frame.calibration or cam.calibration(),
+        )

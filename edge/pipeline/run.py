@@ -14,10 +14,21 @@ from edge.errors import InputError
 from edge.outputs.geojson import write_geojson
 from edge.outputs.inventory import InventoryRow, rows_from_trees, write_inventory, write_text_atomic
 from edge.outputs.report import ReportBuilder, write_report
+from edge.outputs.scene import SCENE_INTERVAL_S, SceneFile
+from edge.perception.detection import Detector
+from edge.pipeline.checkpoint import (
+    CHECKPOINT_FILE,
+    Checkpoint,
+    CheckpointSink,
+    run_key,
+    scene_tick,
+)
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.pipeline import Pipeline
+from edge.pose.time_offset import alignment_report
 from edge.recording import RecordingReader, replay
 from edge.recording.layout import ATTACHMENT_RIG
+from edge.recording.schemas import COMPRESSED_IMAGE
 from edge.rig import Rig, parse_rig
 
 log = logging.getLogger(__name__)
@@ -39,6 +50,28 @@ def rig_of(recording: Path) -> Rig:
     return parse_rig(text.decode("utf-8"), f"{recording}:rig.toml")
 
 
+def check_camera_channel(recording: Path) -> None:
+    """InputError when the recording's summary lists no compressed-image channel (a recording
+    without a summary, e.g. cut short, is not checked: its windows fall back to LiDAR-only)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(recording, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except (McapError, OSError, ValueError):
+        return
+    if summary is None or not summary.channels:
+        return
+    names = {summary.schemas[c.schema_id].name for c in summary.channels.values()
+             if c.schema_id in summary.schemas}
+    if COMPRESSED_IMAGE not in names:
+        raise InputError(
+            f"{recording}: --camera on, but the recording has no camera images "
+            f"({COMPRESSED_IMAGE} channel); use --camera off (LiDAR-only)"
+        )
+
+
 def run_replay(
     recording: str | Path,
     out_dir: str | Path,
@@ -47,20 +80,60 @@ def run_replay(
     rig: Rig | None = None,
     unit: str | None = None,
     progress: bool | None = None,
+    camera: bool | None = None,
+    detector: Detector | None = None,
+    fresh: bool = False,
+    checkpoint_interval_s: float = 1.0,
+    zenoh: str | Path | None = None,
+    linger_s: float = 5.0,
 ) -> ReplayOutcome:
-    """Replay ``recording`` through the pipeline and write the outputs into ``out_dir``."""
+    """Replay ``recording`` through the pipeline and write the outputs into ``out_dir``.
+
+    ``camera``: True/False switch the camera path on/off over ``config.camera.enabled`` (None
+    keeps the config's); on, the recording must carry camera frames (InputError when its summary
+    lists no image channel). ``detector``: the camera path's detector (default: the ONNX model
+    of ``config.camera.model``).
+
+    The tree map is checkpointed into DIR/treemap.sqlite every ``checkpoint_interval_s`` of data
+    time; a run into a DIR that holds an interrupted run's checkpoint (same recording, rig and
+    config) resumes from it unless ``fresh`` (see edge.pipeline.checkpoint). DIR/trees.mcap gets
+    the Foxglove scene of the map once per second of data and at the end."""
     recording, out = Path(recording), Path(out_dir)
     config = config or EdgeConfig()
     if unit is not None:
         config = replace(config, fusion=replace(config.fusion, unit_id=unit))
+    if camera is not None:
+        config = replace(config, camera=replace(config.camera, enabled=camera))
     rig = rig or rig_of(recording)
+    if config.camera.enabled:
+        check_camera_channel(recording)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.toml", config.to_toml())
-    pipeline = Pipeline(rig, config, site_origin=config.site.origin)
-    start = time.perf_counter()
-    stats = replay(recording, pipeline, config=config.replay, progress=progress)
-    pipeline.finish()
-    wall_s = time.perf_counter() - start
+    pipeline = Pipeline(rig, config, site_origin=config.site.origin, detector=detector)
+    mesh = None
+    if zenoh is not None:  # joins the mesh (edge.mesh): publishes while it replays, then lingers
+        from edge.mesh.replay import ReplayMesh
+
+        mesh = ReplayMesh.start(zenoh, site=config.site.name, unit=config.fusion.unit_id,
+                                origin=config.site.origin, config=config.mesh, linger_s=linger_s)
+    key = run_key(recording, repr(rig), config.to_toml())
+    with (
+        Checkpoint.open(out / CHECKPOINT_FILE, key, fresh=fresh) as checkpoint,
+        SceneFile(out / "trees.mcap") as scene,
+    ):
+        checkpoint.restore(pipeline)
+        sink = CheckpointSink(
+            pipeline,
+            checkpoint,
+            interval_s=checkpoint_interval_s,
+            on_tick=(("scene", SCENE_INTERVAL_S, scene_tick(scene)),),
+        )
+        start = time.perf_counter()
+        fed = mesh.wrap(sink, pipeline) if mesh is not None else sink
+        stats = replay(recording, fed, config=config.replay, progress=progress)
+        sink.finish()
+        wall_s = time.perf_counter() - start
+        resumed = checkpoint.describe() | {"scene_updates": scene.updates}
     if pipeline.site is None:
         log.warning("%s: no valid GNSS fix: the inventory is empty", recording)
         rows: list[InventoryRow] = []
@@ -70,6 +143,11 @@ def run_replay(
     origin = pipeline.site.origin if pipeline.site else (0.0, 0.0, 0.0)
     write_geojson(out / "inventory.geojson", rows, origin)
     report = _report(pipeline, stats, recording, wall_s)
+    report["checkpoint"] = resumed
+    offset = rig.gnss.time_offset_s if rig.gnss is not None else 0.0
+    report["time_alignment"] = alignment_report(pipeline.track, pipeline.gyro, offset)
+    if mesh is not None:  # DIR/consensus.csv and DIR/mesh.json after the linger
+        report["mesh"] = mesh.finish(pipeline, out)
     write_report(out / "report.json", report)
     return ReplayOutcome(rows, report, out)
 
@@ -102,6 +180,7 @@ def _report(pipeline: Pipeline, stats, recording: Path, wall_s: float) -> dict[s
             "gnss_sigma_sources": dict(sorted(pipeline.gnss.sigma_sources.items())),
             "gnss_fix_qualities": dict(sorted(pipeline.gnss.fix_qualities.items())),
             "imu": dict(sorted(pipeline.imu.counters.items())),
+            "camera": dict(sorted(pipeline.camera.counters.items())) if pipeline.camera else None,
         },
         "site_origin": list(pipeline.site.origin) if pipeline.site else None,
         "wall_s": wall_s,
