@@ -3,8 +3,10 @@
 - decode: packets/s of our Velodyne decoder and of velodyne_decoder on the same packets, at one
   rotation (75 packets) per call;
 - fusion: seconds per tree-map update with 100 and with 10,000 trees in the map;
-- replay: the real-time factor of the whole LiDAR-only pipeline over a simulated recording,
-  measurement cost per observation, and the peak resident memory of the process.
+- detector: the committed stem detector, FP32 and INT8, at 1 and 2 threads: median latency of
+  one 320x320 inference and of a whole ``detect`` on a 1280x800 frame (letterbox, NMS);
+- replay: the real-time factor of the whole pipeline over a simulated recording with the camera
+  path off and on, measurement cost per observation, and the peak resident memory.
 """
 
 from __future__ import annotations
@@ -47,25 +49,71 @@ def bench_fusion_figures() -> dict[str, Any]:
     return run(sizes=(100, 10_000), repeats=2)
 
 
-def bench_replay_figures(seconds: float = 20.0) -> dict[str, Any]:
-    from edge.pipeline.run import run_replay
-    from edge.sim.run import SimConfig, simulate
+def _median_ms(fn, runs: int) -> float:
+    import time
 
-    with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
-        sim = simulate(Path(tmp) / "sim", SimConfig(seed=3, seconds=seconds, camera=False))
-        outcome = run_replay(sim.recording, Path(tmp) / "out", progress=False)
-    report = outcome.report
+    import numpy as np
+
+    fn()  # warm-up
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1000 * float(np.median(times))
+
+
+def bench_detector_figures(runs: int = 50) -> dict[str, Any] | None:
+    """Per model file and thread count: ``infer_ms`` (the ONNX session on one letterboxed input)
+    and ``detect_ms`` (letterbox, inference, decoding and NMS of a 1280x800 frame)."""
+    import numpy as np
+
+    from edge.perception.detector import MODELS_DIR, DetectorConfig, OnnxDetector, letterbox
+
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 255, (800, 1280, 3), dtype=np.uint8)
+    out: dict[str, Any] = {}
+    for name in ("stem_detector.onnx", "stem_detector_int8.onnx"):
+        path = MODELS_DIR / name
+        if not path.is_file():
+            continue
+        for threads in (1, 2):
+            det = OnnxDetector(path, DetectorConfig(intra_threads=threads))
+            x, _ = letterbox(frame, det.layout.input_hw)
+            feed = {det.layout.input_name: x.astype(det.layout.input_dtype)}
+            out[f"{name}@{threads}t"] = {
+                "input_hw": list(det.layout.input_hw),
+                "infer_ms": _median_ms(lambda d=det, f=feed: d.session.run(None, f), runs),
+                "detect_ms": _median_ms(lambda d=det: d.detect(frame), runs // 2),
+            }
+    return out or None
+
+
+def _replay_figures(recording: Path, out: Path, camera: bool) -> dict[str, Any]:
+    from edge.pipeline.run import run_replay
+
+    report = run_replay(recording, out, camera=camera, progress=False, fresh=True).report
     n_obs = report["counts"]["observations"]
     measure = report["timings_s"].get("measure", {}).get("total", 0.0)
     return {
-        "data_s": report["data_s"],
         "wall_s": report["wall_s"],
-        "realtime_factor_camera_off": report["realtime_factor"],
-        "realtime_factor_camera_on": None,  # the camera path is not built yet
+        "realtime_factor": report["realtime_factor"],
         "observations": n_obs,
         "measure_ms_per_observation": 1000 * measure / n_obs if n_obs else None,
         "stage_seconds": {k: v["total"] for k, v in report["timings_s"].items()},
     }
+
+
+def bench_replay_figures(seconds: float = 20.0) -> dict[str, Any]:
+    """One simulated drive (camera on, 10 fps) replayed with the camera path off and on."""
+    from edge.sim.run import SimConfig, simulate
+
+    with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
+        sim = simulate(Path(tmp) / "sim", SimConfig(seed=3, seconds=seconds, labels=False))
+        figures: dict[str, Any] = {"data_s": seconds}
+        figures["camera_off"] = _replay_figures(sim.recording, Path(tmp) / "off", False)
+        figures["camera_on"] = _replay_figures(sim.recording, Path(tmp) / "on", True)
+    return figures
 
 
 def run_all() -> dict[str, Any]:
@@ -73,8 +121,8 @@ def run_all() -> dict[str, Any]:
         "machine": machine(),
         "decode": bench_decode_figures(),
         "fusion": bench_fusion_figures(),
+        "detector": bench_detector_figures(),
         "replay": bench_replay_figures(),
-        "detector": None,  # the stem detector is not built yet
     }
     figures["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return figures

@@ -20,6 +20,15 @@ def _fmt(value: object) -> str:
     return str(value)
 
 
+def _print(values: dict, depth: int) -> None:
+    for key, value in values.items():
+        if isinstance(value, dict):
+            print(f"{'  ' * depth}{key}:")
+            _print(value, depth + 1)
+        else:
+            print(f"{'  ' * depth}{key}: {_fmt(value)}")
+
+
 def run(args: argparse.Namespace) -> int:
     from edge.bench import run_all
 
@@ -27,11 +36,5 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(figures, indent=1))
         return 0
-    for section, values in figures.items():
-        if isinstance(values, dict):
-            print(f"{section}:")
-            for key, value in values.items():
-                print(f"  {key}: {_fmt(value)}")
-        else:
-            print(f"{section}: {_fmt(values)}")
+    _print(figures, 0)
     return 0
