@@ -4,11 +4,12 @@ identical, name every unit, beat the best single unit's sigma where several unit
 keep the truth inside its 95 % intervals, and use at most 40 B per tree on the wire.
 
 The three 30 s recordings are simulated once and kept in pytest's cache folder
-(.pytest_cache/d/mesh_lanes_s301_30s) for later sessions.
+(.pytest_cache/d/mesh_lanes_s301_30s_<digest of the simulator sources>) for later sessions.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -34,9 +35,20 @@ def _edge(*args: str) -> list[str]:
             *args]
 
 
+def _simulator_digest() -> str:
+    """A digest of the simulator's and drivers' sources: a cached lane is reused only while the
+    code that wrote it is unchanged."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in sorted([*(root / "edge" / "sim").rglob("*.py"), *(root / "drivers").rglob("*.py")]):
+        h.update(path.read_bytes())
+    return h.hexdigest()[:12]
+
+
 @pytest.fixture(scope="session")
 def lanes(request) -> list[Path]:
-    cache = Path(request.config.cache.mkdir(f"mesh_lanes_s{SEED}_{SECONDS}s"))
+    cache = Path(request.config.cache.mkdir(
+        f"mesh_lanes_s{SEED}_{SECONDS}s_{_simulator_digest()}"))
     dirs = [cache / f"lane{k}" for k in range(3)]
     procs = [
         subprocess.Popen(_edge("simulate", "--out", str(d), "--seed", str(SEED), "--lanes", "3",

@@ -53,9 +53,10 @@ def test_expect_passes_the_same_inventory_and_fails_a_regression(recording, tmp_
     assert str(rows[0].tree_id) in capsys.readouterr().err
 
 
-def test_camera_on_is_a_clear_error_until_the_camera_path_exists(recording, tmp_path, capsys):
+def test_camera_on_without_camera_images_is_a_clear_error(recording, tmp_path, capsys):
     assert main(["replay", str(recording), "--out", str(tmp_path), "--camera", "on"]) == 2
-    assert "--camera off" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "no camera images" in err and "--camera off" in err
 
 
 def test_report_draws_a_png_with_truth(recording, tmp_path) -> None:
