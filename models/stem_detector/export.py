@@ -1,0 +1,97 @@
+"""Export the trained stem detector to ONNX FP32 in the ultralytics detect layout.
+
+Output ``output0``: 1 x 5 x 2100 (cx, cy, w, h in 320 x 320 input pixels, then the sigmoid
+``stem`` score; anchors P3 40x40, P4 20x20, P5 10x10 row-major); input ``images`` 1 x 3 x 320
+x 320 RGB 0..1. Metadata as ultralytics writes it: names, imgsz, stride, task, batch, channels.
+BatchNorm is folded into the convolutions before export.
+
+Usage::
+
+    python -m models.stem_detector.export --weights /tmp/detector_run/best.pt \
+        --out models/stem_detector.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from models.stem_detector.model import ExportModel, StemNet
+
+IMGSZ = 320
+
+
+def fuse(module: nn.Module) -> nn.Module:
+    """Fold every Conv2d + BatchNorm2d pair of nn.Sequential blocks (eval mode)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for name, child in module.named_children():
+        if isinstance(child, nn.Sequential):
+            items = list(child)
+            out: list[nn.Module] = []
+            i = 0
+            while i < len(items):
+                a = items[i]
+                if (isinstance(a, nn.Conv2d) and i + 1 < len(items)
+                        and isinstance(items[i + 1], nn.BatchNorm2d)):
+                    out.append(fuse_conv_bn_eval(a, items[i + 1]))
+                    i += 2
+                else:
+                    out.append(fuse(a))
+                    i += 1
+            setattr(module, name, nn.Sequential(*out))
+        else:
+            fuse(child)
+    return module
+
+
+def metadata(imgsz: int = IMGSZ) -> dict[str, str]:
+    return {
+        "description": "edge stem detector (single class, trained on edge simulator frames)",
+        "author": "edge",
+        "date": dt.date.today().isoformat(),
+        "version": "edge-stem-1",
+        "license": "Apache-2.0",
+        "docs": "models/README.md",
+        "stride": "32",
+        "task": "detect",
+        "batch": "1",
+        "imgsz": f"[{imgsz}, {imgsz}]",
+        "names": "{0: 'stem'}",
+        "channels": "3",
+    }
+
+
+def export(weights: Path, out: Path, imgsz: int = IMGSZ) -> None:
+    import onnx
+
+    net = StemNet()
+    net.load_state_dict(torch.load(weights, map_location="cpu"))
+    net.eval()
+    model = ExportModel(fuse(net), imgsz).eval()
+    x = torch.zeros(1, 3, imgsz, imgsz)
+    torch.onnx.export(model, (x,), str(out), input_names=["images"], output_names=["output0"],
+                      opset_version=17, dynamo=False, do_constant_folding=True)
+    m = onnx.load(str(out))
+    del m.metadata_props[:]
+    for k, v in metadata(imgsz).items():
+        m.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(m)
+    onnx.save(m, str(out))
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="export the stem detector to ONNX")
+    ap.add_argument("--weights", type=Path, required=True)
+    ap.add_argument("--out", type=Path, default=Path("models/stem_detector.onnx"))
+    args = ap.parse_args(argv)
+    export(args.weights, args.out)
+    print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)")
+
+
+if __name__ == "__main__":
+    main()
