@@ -306,13 +306,7 @@ class PipelineWorker:
                 builder.add_timing(stage, seconds)
             extra: dict[str, Any] = {
                 "edge": __version__,
-                "pipeline": {
-                    "counters": dict(sorted(p.counters.items())),
-                    "lidar": dict(sorted(p.lidar.counters.items())),
-                    "decoder": p.lidar.decoder.counters.as_dict(),
-                    "gnss": dict(sorted(p.gnss.counters.items())),
-                    "imu": dict(sorted(p.imu.counters.items())),
-                },
+                "pipeline": p.counter_report(),
                 "site_origin": list(p.site.origin) if p.site else None,
             }
             write_report(self.out_dir / "report.json", builder.build(p.tree_map, extra=extra))

@@ -128,6 +128,20 @@ class Pipeline:
             self.camera.finish()
             self.timings.update(self.camera.timings)  # camera_decode, camera_detect (s)
 
+    def counter_report(self) -> dict[str, object]:
+        """Every stage's counters, sorted by name: report.json's ``pipeline`` section (the same in
+        a replay and in the live daemon)."""
+        return {
+            "counters": dict(sorted(self.counters.items())),
+            "lidar": dict(sorted(self.lidar.counters.items())),
+            "decoder": self.lidar.decoder.counters.as_dict(),
+            "gnss": dict(sorted(self.gnss.counters.items())),
+            "gnss_sigma_sources": dict(sorted(self.gnss.sigma_sources.items())),
+            "gnss_fix_qualities": dict(sorted(self.gnss.fix_qualities.items())),
+            "imu": dict(sorted(self.imu.counters.items())),
+            "camera": dict(sorted(self.camera.counters.items())) if self.camera else None,
+        }
+
     def resume(self, tree_map: TreeMap, windows: int) -> None:
         """Continue from a checkpoint: ``tree_map`` holds the first ``windows`` windows, which a
         replay from the start passes over (neither measured nor fused again)."""
