@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from drivers.messages import LidarPacket
+from drivers.messages import VELODYNE_DATA_PORT, LidarPacket
 from drivers.velodyne import VelodyneUdpSource, encode_position_packet
 from drivers.velodyne.encoder import HOUR_US
 from drivers.velodyne.synthetic import synthetic_packets
@@ -79,7 +79,7 @@ def test_real_rate_for_ten_seconds_drops_nothing() -> None:
     assert counters.received_data == len(sent) == 7540
     assert counters.received_position == sent_position == 10
     assert counters.gaps == 0 and counters.bad_packets == 0
-    data_packets = [p for p in sink.packets if p.port == data_port]
+    data_packets = [p for p in sink.packets if p.port == VELODYNE_DATA_PORT]
     assert [p.data for p in data_packets] == sent
     for p in sink.packets:
         assert abs(p.sensor_ns - p.host_ns) < 2_000_000_000  # hour resolved against host time

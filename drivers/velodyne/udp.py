@@ -238,6 +238,9 @@ class VelodyneUdpSource:
 
     def _drain(self, port: int, sock: socket.socket, ancsize: int) -> None:
         is_data = port == self.data_port
+        # LidarPacket.port is the role's standard number whatever port was bound: downstream
+        # (the pipeline, the recording layout) tells data from position packets by it
+        role_port = VELODYNE_DATA_PORT if is_data else VELODYNE_POSITION_PORT
         push = self.sink.push
         counters = self.counters
         while True:
@@ -272,7 +275,7 @@ class VelodyneUdpSource:
                 stamp_us = int.from_bytes(data[offset : offset + 4], "little")
             sensor_ns = resolve_hour_ns(stamp_us, host_ns) if stamp_us < HOUR_US else host_ns
             try:
-                push(LidarPacket(host_ns=host_ns, sensor_ns=sensor_ns, data=data, port=port))
+                push(LidarPacket(host_ns=host_ns, sensor_ns=sensor_ns, data=data, port=role_port))
             except Exception:
                 counters.sink_errors += 1
                 log.exception("sink failed on a Velodyne packet")

@@ -35,9 +35,6 @@ from pathlib import Path
 from typing import Any
 
 from drivers.messages import (
-    VELODYNE_DATA_PORT,
-    VELODYNE_POSITION_PORT,
-    LidarPacket,
     RawMessage,
 )
 from edge import __version__
@@ -66,20 +63,13 @@ class DaemonError(EdgeError):
 
 
 class Intake:
-    """The RawSink every driver thread pushes into: the pipeline queue and the recorder.
-
-    ``lidar_ports`` maps the UDP ports actually bound to the roles' standard numbers (data 2368,
-    position 8308), which is what ``LidarPacket.port`` means downstream (the pipeline and the
-    recording layout tell data from position packets by it)."""
+    """The RawSink every driver thread pushes into: the pipeline queue and the recorder."""
 
     def __init__(self, queue: KindQueue, recorder: RotatingRecorder | None) -> None:
         self.queue = queue
         self.recorder = recorder
-        self.lidar_ports: dict[int, int] = {}
 
     def push(self, msg: RawMessage) -> None:
-        if isinstance(msg, LidarPacket) and msg.port in self.lidar_ports:
-            msg = replace(msg, port=self.lidar_ports[msg.port])
         self.queue.push(msg)
         if self.recorder is not None:
             self.recorder.push(msg)
@@ -149,12 +139,6 @@ class Daemon:
                 src.start()
             except UdpSourceError as exc:
                 raise DaemonError(f"{self.source}: daemon.lidar: {exc}") from exc
-            data_port, position_port = src.ports
-            if (data_port, position_port) != (VELODYNE_DATA_PORT, VELODYNE_POSITION_PORT):
-                intake.lidar_ports = {
-                    data_port: VELODYNE_DATA_PORT,
-                    position_port: VELODYNE_POSITION_PORT,
-                }
             self.sources.append(src)
         if dc.gnss.port:
             from drivers.nmea import NmeaFramer, NmeaMessageFactory
