@@ -132,3 +132,26 @@ def test_bad_stamps_and_closed_writer_raise(tmp_path, frames) -> None:
         lw.add(T0 + 1, frames[1])
     doc = json.loads((tmp_path / "labels" / "coco.json").read_text())
     assert len(doc["images"]) == 1
+
+
+def test_yolo_lines_hold_every_vertex_as_6_decimal_fractions(tmp_path, frames) -> None:
+    """The YOLO text (built from tables of quarter-pixel positions) is exactly "%.6f" of each
+    COCO vertex divided by the image size, clipped to 0..1 (single-part stems, where the YOLO
+    polygon is the COCO one)."""
+    with LabelWriter(tmp_path) as lw:
+        lw.add(T0, frames[1])
+    lines = (tmp_path / "labels" / f"{T0}.txt").read_text().splitlines()
+    anns = json.loads((tmp_path / "labels" / "coco.json").read_text())["annotations"]
+    h, w = frames[1].instance.shape
+    checked = 0
+    for line, ann in zip(lines, anns, strict=True):
+        if len(ann["segmentation"]) != 1:
+            continue
+        xy = np.asarray(ann["segmentation"][0], np.float64).reshape(-1, 2)
+        flat = np.clip(xy / np.array([w, h], np.float64), 0.0, 1.0).reshape(-1).tolist()
+        assert line == "0 " + " ".join(f"{v:.6f}" for v in flat)
+        checked += 1
+    assert checked >= 1
+    odd = np.array([[0.1, 0.3], [w + 5.0, 2.0], [3.7, h - 0.2]])   # not on quarter pixels
+    assert lw._yolo_coords(odd, w, h) == " ".join(
+        f"{v:.6f}" for v in np.clip(odd / [w, h], 0.0, 1.0).reshape(-1))

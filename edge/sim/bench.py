@@ -3,7 +3,10 @@
     python -m edge.sim.bench [--seconds 60] [--camera on|off] [--fps 10] [--out DIR]
 
 Prints the wall and CPU seconds of one ``simulate`` run, the real-time factor (simulated seconds
-per wall second; above 1 is faster than real time) and the seconds spent per sensor stage.
+per wall or CPU second; above 1 is faster than real time) and the wall and CPU seconds spent per
+stage (``camera`` includes ``camera_render``, rendering plus JPEG encoding, and
+``camera_labels``, the label files). Run it with ``OMP_NUM_THREADS=1`` for the one-core figure
+(OpenCV is set to one thread here).
 """
 
 from __future__ import annotations
@@ -21,6 +24,9 @@ def benchmark(seconds: float = 60.0, *, camera: bool = True, fps: float = 10.0,
               labels: bool = True, out_dir: Path | None = None, seed: int = 0
               ) -> dict[str, object]:
     """Run one simulation and return its figures (seconds, messages, real-time factor)."""
+    import cv2
+
+    cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(out_dir) if out_dir is not None else Path(tmp)
         cpu0 = time.process_time()
@@ -36,7 +42,8 @@ def benchmark(seconds: float = 60.0, *, camera: bool = True, fps: float = 10.0,
         "cpu_s": round(cpu, 2),
         "realtime_factor_wall": round(seconds / res.wall_seconds, 2),
         "realtime_factor_cpu": round(seconds / cpu, 2),
-        "stage_s": {k: round(v, 2) for k, v in res.stage_seconds.items()},
+        "stage_wall_s": {k: round(v, 2) for k, v in res.stage_seconds.items()},
+        "stage_cpu_s": {k: round(v, 2) for k, v in res.stage_cpu_seconds.items()},
         "messages": res.counts,
         "recording_mb": round(size / 1e6, 1),
     }

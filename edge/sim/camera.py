@@ -16,9 +16,10 @@ z forward):
 
 The lens model is OpenCV's pinhole with ``[k1, k2, p1, p2, k3]``: each output (distorted) pixel is
 rendered along its own undistorted ray, so the image matches ``cv2.projectPoints`` of the scene.
-Terrain hits, light, sky and wall colours are cast on a coarse grid (every 8th pixel) and
+Terrain hits, light, sky and wall colours are cast on a coarse grid (every 16th pixel) and
 upsampled; the ground texture (a mip pyramid sampled with ``cv2.remap``), the wall's silhouette
-and the foliage sprites are resolved at half resolution; logs and stems are ray-cast at full
+(its treeline looked up at each pixel's own azimuth) and the foliage sprites are resolved at
+half resolution; logs and stems are ray-cast at full
 resolution, stems near to far only inside the row spans of their bounding-sphere chains (with
 an undistorted lens trimmed per row to the wedge where the stem's bounding cylinder can be hit;
 stems wholly outside the view are skipped: both pre-tests are conservative, so they change no
@@ -28,7 +29,8 @@ Modules (``edge.sim.render``): ``style`` (RenderStyle), ``frame`` (output types,
 ``lens`` (rays, projection helpers), ``textures`` and ``sprites`` (procedural textures),
 ``common`` (constants, buffers, radius tables), ``screen`` (screen-space bounds),
 ``background`` (sky, wall, ground), ``terrain`` (terrain hits, lighting, haze), ``foliage``,
-``stems``, ``logs`` and ``renderer`` (``CameraRenderer``: set-up, pipeline, post).
+``stems`` (set-up, culling), ``stemspans`` (candidate pixels), ``stemcast`` (cast, shading),
+``logs`` and ``renderer`` (``CameraRenderer``: set-up, pipeline, post).
 This module re-exports the public names and holds the per-stage benchmark.
 
 The instance mask holds, per pixel, the ``tree_id`` of the stem that is the nearest surface there

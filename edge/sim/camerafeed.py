@@ -70,7 +70,8 @@ class CameraFeed:
 
             encode = encode_jpeg
         self._encode = encode
-        self.render_s = 0.0
+        self.render_s = self.render_cpu_s = 0.0    # rendering and encoding (wall, CPU s)
+        self.labels_s = self.labels_cpu_s = 0.0    # label writing (wall, CPU s)
         self._last_host = -1
 
     def pose(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
@@ -87,12 +88,16 @@ class CameraFeed:
         for i in idx:
             sensor = int(self.t_ns[i])
             R, c = self.pose(sensor)
-            w0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.process_time()
             frame = self.renderer.render(R, c, int(i))
             data = self._encode(frame.rgb, self.quality)
-            self.render_s += time.perf_counter() - w0
+            w1, c1 = time.perf_counter(), time.process_time()
+            self.render_s += w1 - w0
+            self.render_cpu_s += c1 - c0
             if self.labels is not None:
                 self.labels.add(sensor, frame, data)
+                self.labels_s += time.perf_counter() - w1
+                self.labels_cpu_s += time.process_time() - c1
             host = sensor + 30_000_000 + int(self.rng.integers(0, 8_000_000))
             host = max(host, self._last_host + 1)
             self._last_host = host

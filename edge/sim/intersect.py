@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from edge.sim.scene import Scene
+from edge.sim.terrainraster import TerrainRaster
 
 _INF = np.inf
 
@@ -113,12 +114,14 @@ class _SurfaceIntersections:
     lg_r: np.ndarray
     max_slope: float
     amp_sum: float
+    ground_grid: TerrainRaster
 
     # ------------------------------------------------------------------ surfaces
     def _ground(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         """First intersection range with the terrain (inf where none within max range): Newton
         from the tangent plane under the origin, then a sampled check for a nearer crossing."""
         terr = self.scene.terrain
+        grid = self.ground_grid          # height and gradient lookups (TerrainRaster)
         n = len(o)
         t_out = np.full(n, _INF)
         hxy = np.sqrt(d[:, 0] ** 2 + d[:, 1] ** 2)
@@ -131,9 +134,9 @@ class _SurfaceIntersections:
         idx = np.nonzero(may)[0]
         if idx.size == 0:
             return t_out
-        # float32 from here: the terrain's sinusoids are ~20x faster, and 1e-5 m is plenty
+        # float32 from here (1e-5 m is plenty)
         oo, dd = o[idx].astype(np.float32), d[idx].astype(np.float32)
-        h0, ge, gn = terr.height_and_gradient(oo[:, 0], oo[:, 1])
+        h0, ge, gn = grid.height_and_gradient(oo[:, 0], oo[:, 1])
         den = ge * dd[:, 0] + gn * dd[:, 1] - dd[:, 2]
         t = np.where(den > 1e-6, (oo[:, 2] - h0) / np.maximum(den, 1e-6), self.max_range)
         t = np.clip(t, 0.0, self.max_range)
@@ -141,31 +144,38 @@ class _SurfaceIntersections:
         def newton(t: np.ndarray, oo: np.ndarray, dd: np.ndarray, steps: int) -> np.ndarray:
             t = t.copy()
             act = np.arange(len(t))
+            ta = t.copy()
+            ox, oy, oz = (np.ascontiguousarray(oo[:, k]) for k in range(3))
+            dx, dy, dz = (np.ascontiguousarray(dd[:, k]) for k in range(3))
             for _ in range(steps):
-                ta, oa, da = t[act], oo[act], dd[act]
-                h, ge, gn = terr.height_and_gradient(oa[:, 0] + ta * da[:, 0],
-                                                     oa[:, 1] + ta * da[:, 1])
-                f = oa[:, 2] + ta * da[:, 2] - h
-                fp = da[:, 2] - ge * da[:, 0] - gn * da[:, 1]
+                h, ge, gn = grid.height_and_gradient(ox + ta * dx, oy + ta * dy)
+                f = oz + ta * dz - h
+                fp = dz - ge * dx - gn * dy
                 ok = np.abs(fp) > 1e-9
                 step = np.where(ok, f / np.where(ok, fp, 1.0), 0.0)
-                t[act] = np.clip(ta - step, 0.0, 2 * self.max_range)
+                tn = np.clip(ta - step, 0.0, 2 * self.max_range)
+                t[act] = tn
                 # converged, or beyond the range (no hit that matters): stop iterating
-                tn = t[act]
-                act = act[(np.abs(step) > 1e-4) & (tn < 1.5 * self.max_range) & (tn > 0.0)]
-                if act.size == 0:
+                keep = np.flatnonzero((np.abs(step) > 1e-4) & (tn < 1.5 * self.max_range)
+                                      & (tn > 0.0))
+                if keep.size == 0:
                     break
+                act, ta = act[keep], tn[keep]
+                ox, oy, oz, dx, dy, dz = (a[keep] for a in (ox, oy, oz, dx, dy, dz))
             return t
 
         t = newton(t, oo, dd, 6)
-        f = oo[:, 2] + t * dd[:, 2] - terr.height(oo[:, 0] + t * dd[:, 0], oo[:, 1] + t * dd[:, 1])
-        good = (np.abs(f) < 2e-3) & (t > 0) & (t <= self.max_range)
+        f = oo[:, 2] + t * dd[:, 2] - grid.height(oo[:, 0] + t * dd[:, 0], oo[:, 1] + t * dd[:, 1])
+        # (the raster's bilinear weights are quantised: the looked-up height may step by up
+        # to slope x cell / 32 between neighbouring ranges, so Newton settles within that)
+        tol = 2e-3 + 1.5 * self.max_slope * grid.res / 32.0
+        good = (np.abs(f) < tol) & (t > 0) & (t <= self.max_range)
         # a bump in front of the Newton root: sample the ray, re-solve the few that cross earlier
         far = np.nonzero(good & (t > 8.0))[0]
         if far.size:
             frac = np.linspace(0.2, 0.9, 4)
             ts = t[far, None] * frac[None, :]
-            g = oo[far, 2, None] + ts * dd[far, 2, None] - terr.height(
+            g = oo[far, 2, None] + ts * dd[far, 2, None] - grid.height(
                 oo[far, 0, None] + ts * dd[far, 0, None], oo[far, 1, None] + ts * dd[far, 1, None])
             below = g < 0
             has = below.any(axis=1)
@@ -177,7 +187,7 @@ class _SurfaceIntersections:
                 lo = np.where(j > 0, ts[has][rows, np.maximum(j - 1, 0)], 0.0)
                 for _ in range(12):
                     mid = 0.5 * (lo + hi)
-                    gm = oo[fi, 2] + mid * dd[fi, 2] - terr.height(
+                    gm = oo[fi, 2] + mid * dd[fi, 2] - grid.height(
                         oo[fi, 0] + mid * dd[fi, 0], oo[fi, 1] + mid * dd[fi, 1])
                     neg = gm < 0
                     hi = np.where(neg, mid, hi)

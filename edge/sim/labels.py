@@ -94,8 +94,8 @@ def _merge_polygons(polys: list[np.ndarray]) -> np.ndarray:
     # squared distances (M, N) as |a|^2 + |b|^2 - 2 a.b: exact, as the vertices are
     # multiples of 1/4 px well inside float64's integer range
     d = main @ (-2.0 * allp.T)
-    d += np.einsum("ij,ij->i", main, main)[:, None]
-    d += np.einsum("ij,ij->i", allp, allp)[None, :]
+    d += (main[:, 0] * main[:, 0] + main[:, 1] * main[:, 1])[:, None]
+    d += (allp[:, 0] * allp[:, 0] + allp[:, 1] * allp[:, 1])[None, :]
     col_min = d.min(axis=0)
     col_arg = d.argmin(axis=0)
     starts = np.cumsum(sizes) - sizes
@@ -137,6 +137,7 @@ class LabelWriter:
         self._annotations: list[dict[str, Any]] = []
         self._stamps: set[int] = set()
         self._closed = False
+        self._coord_tables: dict[int, np.ndarray] = {}
         self.n_frames = 0
         self.n_labels = 0
 
@@ -167,9 +168,7 @@ class LabelWriter:
             if not polys:
                 continue
             merged = _merge_polygons(polys)
-            norm = np.clip(merged / np.array([w, h], np.float64), 0.0, 1.0)
-            flat = norm.reshape(-1).tolist()
-            lines.append(f"{STEM_CLASS} " + ("%.6f " * len(flat) % tuple(flat))[:-1])
+            lines.append(f"{STEM_CLASS} " + self._yolo_coords(merged, w, h))
             x0, y0, x1, y1 = lb.box_xyxy
             self._annotations.append({
                 "id": len(self._annotations) + 1,
@@ -192,6 +191,31 @@ class LabelWriter:
             (self.images_dir / f"{t_ns}.jpg").write_bytes(data)
         self.n_frames += 1
         self.n_labels += len(lines)
+
+    def _yolo_coords(self, pts: np.ndarray, w: int, h: int) -> str:
+        """"x1 y1 x2 y2 ..." of polygon ``pts`` (K, 2) px, normalised by the image size and
+        clipped to 0..1, each as "%.6f". The vertices are multiples of 1/4 px, so the strings
+        come from per-size tables of every quarter-pixel position (the same text as formatting
+        each value, several times cheaper); any other value is formatted directly."""
+        q = np.rint(pts * 4.0)
+        if not np.array_equal(q * 0.25, pts):
+            norm = np.clip(pts / np.array([w, h], np.float64), 0.0, 1.0)
+            flat = norm.reshape(-1).tolist()
+            return ("%.6f " * len(flat) % tuple(flat))[:-1]
+        tx, ty = self._coord_table(w), self._coord_table(h)
+        out = np.empty(2 * pts.shape[0], object)
+        out[0::2] = tx[np.clip(q[:, 0], 0, 4 * w).astype(np.int64)]
+        out[1::2] = ty[np.clip(q[:, 1], 0, 4 * h).astype(np.int64)]
+        return " ".join(out.tolist())
+
+    def _coord_table(self, size: int) -> np.ndarray:
+        """"%.6f" of k / 4 / size for k = 0 .. 4 size (object array, cached per size)."""
+        tab = self._coord_tables.get(size)
+        if tab is None:
+            vals = np.clip((np.arange(4 * size + 1) * 0.25) / np.float64(size), 0.0, 1.0)
+            tab = np.array([f"{v:.6f}" for v in vals.tolist()], object)
+            self._coord_tables[size] = tab
+        return tab
 
     @staticmethod
     def _polygons(instance: np.ndarray, lb: StemLabel) -> list[np.ndarray]:

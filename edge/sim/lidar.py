@@ -135,23 +135,31 @@ class LidarSimulator:
         t_s = fire.ravel() * 1e-9  # s after the start
         az_deg = self.az0_deg + fire.ravel().astype(np.float64) * self.deg_per_ns
         az = np.deg2rad(az_deg % 360.0).astype(np.float32)  # float32 trig: fast, 1e-7 rad
+        n_col = len(k) * nfb * CHANNELS_PER_BLOCK // LASERS
         laser = np.tile(self._ch_laser, len(k) * nfb)
         ce, se = self._cos_el[laser], self._sin_el[laser]
-        xl = (ce * np.cos(az)).astype(np.float64)  # ray direction in the LiDAR frame
-        yl = (-ce * np.sin(az)).astype(np.float64)
-        # the vehicle pose at every firing: per firing sequence (column) plus the 16 offsets
+        xl = (ce * np.cos(az)).astype(np.float64).reshape(n_col, LASERS)  # LiDAR-frame rays
+        yl = (-ce * np.sin(az)).astype(np.float64).reshape(n_col, LASERS)
+        se = se.reshape(n_col, LASERS)
+        # the vehicle pose per firing sequence (column) and its rate: every firing's origin
+        # is the column's lever-arm point moved on linearly to that firing's time; the ray
+        # directions use the column's attitude at its middle firing (within 35 us of every
+        # firing: < 1e-5 rad at any plausible turn rate)
         table = PoseTable(self.traj, t_s[0], t_s[-1] + 1e-3)
         t_col = fire.reshape(-1, LASERS)[:, 0] * 1e-9
-        pb, Rb = table.at_columns(t_col, np.arange(LASERS) * FIRING_NS * 1e-9)
-        pb, Rb = pb.reshape(-1, 3), Rb.reshape(-1, 9)
-        m = self.R_bl  # ray directions in the base frame (written out: matmul is slow here)
-        d_b = [m[i, 0] * xl + m[i, 1] * yl + m[i, 2] * se for i in range(3)]
-        origin = np.empty_like(pb)
-        d = np.empty_like(pb)
+        pc, Rc, dpc, dRc = table.columns(t_col)
+        Rm = Rc.reshape(-1, 3, 3)
+        dRm = dRc.reshape(-1, 3, 3)
+        o_col = pc + Rm @ self.t_bl                         # (C, 3) lidar origin
+        do_col = dpc + dRm @ self.t_bl                      # (C, 3) its velocity (m/s)
+        dt = np.arange(LASERS) * (FIRING_NS * 1e-9)
+        origin = (o_col[:, None, :] + dt[None, :, None] * do_col[:, None, :]).reshape(-1, 3)
+        Rmid = (Rc + (0.5 * dt[-1]) * dRc) @ np.kron(np.eye(3), self.R_bl)  # R_site_lidar
+        d = np.empty((n_col, LASERS, 3))
         for i in range(3):  # the batched 3x3 products, written out (einsum is slow at this)
-            r0, r1, r2 = Rb[:, 3 * i], Rb[:, 3 * i + 1], Rb[:, 3 * i + 2]
-            origin[:, i] = pb[:, i] + r0 * self.t_bl[0] + r1 * self.t_bl[1] + r2 * self.t_bl[2]
-            d[:, i] = r0 * d_b[0] + r1 * d_b[1] + r2 * d_b[2]
+            d[..., i] = (Rmid[:, 3 * i, None] * xl + Rmid[:, 3 * i + 1, None] * yl
+                         + Rmid[:, 3 * i + 2, None] * se)
+        d = d.reshape(-1, 3)
         hits = self.caster.cast(origin, d, per_column=LASERS)
 
         shape = (len(k), nfb, CHANNELS_PER_BLOCK)

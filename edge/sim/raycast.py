@@ -24,6 +24,7 @@ import numpy as np
 from edge.sim.intersect import _INF, _StemArrays, _SurfaceIntersections
 from edge.sim.intersect import _Outline as _Outline  # re-export (it lived here)
 from edge.sim.scene import Scene, crown_volumes
+from edge.sim.terrainraster import terrain_raster
 
 KIND_NONE = 0
 KIND_GROUND = 1
@@ -101,6 +102,8 @@ class RayCaster(_SurfaceIntersections):
             np.linspace(n0 - max_range_m, n1 + max_range_m, 300)))
         self.max_slope = float(np.hypot(ge, gn).max()) * 1.1 + 0.01
         self.amp_sum = float(np.sum(np.abs(scene.terrain.amp_m)))
+        self.ground_grid = terrain_raster(scene.terrain, tuple(scene.bounds),
+                                          max(150.0, self.max_range + 10.0))
         # culling circles of every object: stems, shrubs, logs in that order
         lg_c = 0.5 * (self.lg_p0[:, :2] + self.lg_p1[:, :2])
         lg_rad = 0.5 * np.linalg.norm(self.lg_p1[:, :2] - self.lg_p0[:, :2], axis=1) + self.lg_r
@@ -135,12 +138,15 @@ class RayCaster(_SurfaceIntersections):
         binary search in the monotonic (unwrapped) heading sequence."""
         n = len(o)
         ncol = n // per_column
-        oc = o.reshape(ncol, per_column, 3).mean(axis=1)[:, :2]
+        # each column's origin and heading: those of its middle ray (the culling margins below
+        # hold the others: the origins' spread within a column is far below 0.02 m, and
+        # ``spread`` bounds the headings' angle from the middle one)
+        mid = per_column // 2
+        oc = np.ascontiguousarray(o.reshape(ncol, per_column, 3)[:, mid, :2])
         dxy = d[:, :2].reshape(ncol, per_column, 2)
         hn = np.maximum(np.sqrt(dxy[..., 0] ** 2 + dxy[..., 1] ** 2), 1e-9)  # (C, per_column)
         u = dxy / hn[..., None]
-        uc = u.sum(axis=1)
-        uc /= np.maximum(np.linalg.norm(uc, axis=1, keepdims=True), 1e-9)
+        uc = np.ascontiguousarray(u[:, mid])
         spread = np.abs(u[..., 0] * uc[:, None, 1] - u[..., 1] * uc[:, None, 0]).max(axis=1)
         heading = np.unwrap(np.arctan2(uc[:, 1], uc[:, 0]))
         # a clockwise rotor makes headings decrease: flip them to increase

@@ -90,6 +90,8 @@ class SimResult:
     sim_seconds: float = 0.0
     wall_seconds: float = 0.0
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    stage_cpu_seconds: dict[str, float] = field(default_factory=dict)
+    cpu_seconds: float = 0.0
     scene: Scene | None = None
 
 
@@ -184,15 +186,17 @@ class _Sensors:
                 labels=self.labels,
             )
 
-    def chunk(self, t0: int, t1: int, timing: dict[str, float]) -> list[RawMessage]:
-        """Every message acquired in [t0, t1) ns after the start; adds seconds per sensor to
-        ``timing``."""
+    def chunk(self, t0: int, t1: int, timing: dict[str, float],
+              cpu: dict[str, float]) -> list[RawMessage]:
+        """Every message acquired in [t0, t1) ns after the start; adds wall seconds per sensor
+        to ``timing`` and CPU seconds (this process) to ``cpu``."""
         msgs: list[RawMessage] = []
 
         def timed(name: str, produce) -> None:
-            w = time.perf_counter()
+            w, c = time.perf_counter(), time.process_time()
             msgs.extend(produce())
             timing[name] = timing.get(name, 0.0) + time.perf_counter() - w
+            cpu[name] = cpu.get(name, 0.0) + time.process_time() - c
 
         if self.lidar is not None:
             lidar = self.lidar
@@ -216,13 +220,14 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
 
     cfg = config or SimConfig()
     _validate(cfg)
-    wall0 = time.perf_counter()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rig_text = cfg.rig_toml if cfg.rig_toml is not None else DEFAULT_RIG_TOML
     rig = parse_rig(rig_text, source=cfg.rig_source)
     timing: dict[str, float] = {}
-    w = time.perf_counter()
+    cpu: dict[str, float] = {}
+    w, c = time.perf_counter(), time.process_time()
     scene = make_scene(
         cfg.seed, n_trees=cfg.n_trees, n_lanes=cfg.n_lanes, dbh_mean_cm=cfg.dbh_mean_cm,
         dbh_sd_cm=cfg.dbh_sd_cm, tall_undergrowth_fraction=cfg.tall_undergrowth_fraction,
@@ -232,6 +237,7 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
                       speed)
     sensors = _Sensors(cfg, rig, scene, traj, out)
     timing["setup"] = time.perf_counter() - w
+    cpu["setup"] = time.process_time() - c
 
     metadata = {
         "generator": "edge.sim",
@@ -252,24 +258,28 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
         task = bar.add_task("simulating", total=cfg.seconds) if bar else None
         for t0 in range(0, total_ns, CHUNK_NS):
             t1 = min(t0 + CHUNK_NS, total_ns)
-            for m in sensors.chunk(t0, t1, timing):
+            for m in sensors.chunk(t0, t1, timing, cpu):
                 heapq.heappush(pending, (m.host_ns, seq, m))
                 seq += 1
             horizon = cfg.start_ns + t1  # every later message is acquired after this
-            w = time.perf_counter()
+            w, c = time.perf_counter(), time.process_time()
             while pending and pending[0][0] < horizon:
                 msg = heapq.heappop(pending)[2]
                 rec.push(msg)
                 counts[_kind(msg)] += 1
             timing["record"] = timing.get("record", 0.0) + time.perf_counter() - w
+            cpu["record"] = cpu.get("record", 0.0) + time.process_time() - c
             if bar:
                 bar.update(task, completed=t1 / 1e9)
-        w = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         while pending:
             msg = heapq.heappop(pending)[2]
             rec.push(msg)
             counts[_kind(msg)] += 1
-        timing["record"] = timing.get("record", 0.0) + time.perf_counter() - w
+    # (closing the recorder flushes its last chunk: counted as recording)
+    timing["record"] = timing.get("record", 0.0) + time.perf_counter() - w
+    cpu["record"] = cpu.get("record", 0.0) + time.process_time() - c
+    w, c = time.perf_counter(), time.process_time()
     if sensors.labels is not None:
         sensors.labels.close()
 
@@ -278,8 +288,14 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
     n = write_truth_csv(truth, scene, path_xy)
     rig_path = out / "rig.toml"
     rig_path.write_text(rig_text, encoding="utf-8")
+    timing["finish"] = time.perf_counter() - w
+    cpu["finish"] = time.process_time() - c
     if sensors.camera is not None:
         timing["camera_render"] = sensors.camera.render_s
+        cpu["camera_render"] = sensors.camera.render_cpu_s
+        if sensors.labels is not None:
+            timing["camera_labels"] = sensors.camera.labels_s
+            cpu["camera_labels"] = sensors.camera.labels_cpu_s
     return SimResult(
         out_dir=out,
         recording=rec_path,
@@ -291,6 +307,8 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
         sim_seconds=cfg.seconds,
         wall_seconds=time.perf_counter() - wall0,
         stage_seconds=timing,
+        stage_cpu_seconds=cpu,
+        cpu_seconds=time.process_time() - cpu0,
         scene=scene,
     )
 

@@ -219,12 +219,12 @@ class PoseTable:
         self._p = ps.p
         self._R = ps.R.reshape(n, 9)
 
-    def at_columns(
-        self, t_col_s: np.ndarray, offsets_s: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Poses at ``t_col_s[c] + offsets_s[j]`` for every column c and offset j (offsets
-        shorter than the table step): (C, J, 3) base origins and (C, J, 3, 3) R_site_base,
-        linear in time between the table's samples like ``at``, without per-point gathers."""
+    def columns(self, t_col_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                     np.ndarray]:
+        """Per column start time t_col_s (C,): base origin (C, 3), R_site_base (C, 9,
+        row-major) and their rates of change (per second) there: linear in time between the
+        table's samples like ``at``, so ``p + dt * dp`` is the pose dt seconds later (for dt
+        shorter than the table step) without materialising every firing's pose."""
         x = (np.asarray(t_col_s) - self.t0) / self.step
         i = np.clip(np.floor(x).astype(np.int64), 0, len(self._p) - 2)
         w = (x - i)[:, None]
@@ -232,10 +232,8 @@ class PoseTable:
         dR = self._R[i + 1] - self._R[i]
         p_c = self._p[i] + w * dp
         R_c = self._R[i] + w * dR
-        f = np.asarray(offsets_s)[None, :, None] / self.step
-        p = p_c[:, None, :] + f * dp[:, None, :]
-        R = R_c[:, None, :] + f * dR[:, None, :]
-        return p, R.reshape(len(x), -1, 3, 3)
+        inv = 1.0 / self.step
+        return p_c, R_c, dp * inv, dR * inv
 
     def at(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) base origin and (N, 3, 3) R_site_base at t_s (within the table's span)."""

@@ -42,42 +42,59 @@ class BackgroundMixin:
         cand[wi] = 1.0
         cand *= ~use_g
         q = (~use_g).astype(np.float32)
-        nw = self._wall_trunks.size
-        ia = ((np.arctan2(dq[wi, 1], dq[wi, 0]) / (2 * math.pi) + 0.5) * nw).astype(np.int64)
         sky = self._sky(dq) * q[:, None]
         wall = np.zeros((n, 3), np.float32)
         wall[wi] = wall_col
         wall *= cand[:, None]
-        planes = np.zeros((8, n), np.float32)          # scalar fields, upsampled one by one
+        planes = np.zeros((7, n), np.float32)          # scalar fields, upsampled one by one
         planes[0] = q
         planes[1] = cand
         planes[2] = t_w * q
         planes[3, wi] = hz
-        planes[4, wi] = self._wall_top[ia % nw]
         planes[3] *= cand
-        planes[4] *= cand
         gi = np.flatnonzero(use_g)
         if gi.size:
             p = o.astype(np.float32) + t_g[gi, None] * dq[gi]
-            planes[5, gi] = t_g[gi]
-            planes[6, gi] = 1.0
-            planes[7, gi] = self._ground_light(p, dq[gi], t_g[gi])
+            planes[4, gi] = t_g[gi]
+            planes[5, gi] = 1.0
+            planes[6, gi] = self._ground_light(p, dq[gi], t_g[gi])
 
         def upsample(x: np.ndarray) -> np.ndarray:
             return cv2.resize(x.reshape(hq, wq, -1), (wh, hh), interpolation=cv2.INTER_LINEAR)
 
         up = [upsample(pl) for pl in planes]
-        q_up = np.maximum(up[0], 1e-6)
+        inv_q = np.float32(1.0) / np.maximum(up[0], np.float32(1e-6))
         colour = upsample(sky)
-        colour /= q_up[..., None]
+        colour *= inv_q[..., None]
         cw = up[1]
-        is_wall = (cw > 0.05) & (up[3] < up[4]) & (up[6] <= 0.5)    # hz < treeline (x cw)
-        wall_up = upsample(wall)
-        wall_up /= np.maximum(cw, 1e-6)[..., None]
-        cv2.copyTo(wall_up, is_wall.view(np.uint8), colour)
-        depth = np.where(is_wall, up[2] / q_up, np.float32(1e4)).astype(np.float32)
-        self._ground_half(up[5], up[6], up[7], rot, o, colour, depth)
+        depth = np.full((hh, wh), 1e4, np.float32)
+        rows = np.flatnonzero((cw > 0.05).any(axis=1))   # the band of rows with wall
+        if rows.size:
+            b = slice(int(rows[0]), int(rows[-1]) + 1)
+            cwb = cw[b]
+            treeline = self._treeline_half(cwb, rot, b)
+            is_wall = (cwb > 0.05) & (up[3][b] < treeline) & (up[5][b] <= 0.5)  # hz < treeline
+            wall_up = cv2.resize(wall.reshape(hq, wq, 3), (wh, hh),
+                                 interpolation=cv2.INTER_LINEAR)[b]
+            wall_up *= (np.float32(1.0) / np.maximum(cwb, np.float32(1e-6)))[..., None]
+            cv2.copyTo(wall_up, is_wall.view(np.uint8), colour[b])
+            np.copyto(depth[b], up[2][b] * inv_q[b], where=is_wall)
+        self._ground_half(up[4], up[5], up[6], rot, o, colour, depth)
         return _Buffer(colour, depth)
+
+    def _treeline_half(self, cw: np.ndarray, rot: np.ndarray, rows: slice) -> np.ndarray:
+        """The wall's treeline height (m) times the wall weight ``cw`` (like the upsampled
+        hz x weight it is compared with) per half-resolution pixel of the image ``rows``:
+        looked up at each pixel's own azimuth, so the distant crowns keep their pointed tops
+        (the coarse grid would round them off)."""
+        dh = cv2.transform(self._rays_half[rows], rot[:2].astype(np.float32))
+        nw = self._wall_top.size
+        ia = ((np.arctan2(dh[..., 1], dh[..., 0]) * np.float32(1.0 / (2 * math.pi))
+               + np.float32(0.5)) * np.float32(nw)).astype(np.int32)
+        ia %= nw
+        out = np.take(self._wall_top, ia)
+        out *= cw
+        return out
 
     def _ground_half(self, t_up: np.ndarray, w_up: np.ndarray, l_up: np.ndarray,
                      rot: np.ndarray, o: np.ndarray, colour: np.ndarray,

@@ -17,7 +17,7 @@ _BARK_TILE_M = (2.0, 0.5)  # the tile's size on the stem (height, arc length) at
 _GROUND_TILE = 2048       # ground texture tile side (px)
 _GROUND_TILE_M = 12.0     # its side on the ground (m)
 _SPECIES = ("beech", "pine", "spruce", "birch")
-_GEOMETRY_STEP = 8        # sky, wall and terrain hits are cast every 8th pixel (smooth)
+_GEOMETRY_STEP = 16       # sky, wall and terrain hits are cast every 16th pixel (smooth)
 _STEM_ITERATIONS = 2      # fixed-point steps on the outline radius after the bounding cylinder
 _STEM_SPHERES = 96        # bounding spheres along each stem (tight per-height screen masks)
 _ROUND, _CONE, _FLAT = 0, 1, 2     # foliage sprite shapes
@@ -47,6 +47,15 @@ def _rows_view(a: np.ndarray) -> np.ndarray:
 def _take_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Rows ``a.reshape(-1, 3)[idx]`` of a C-contiguous float32 array, as (N, 3)."""
     return np.take(_rows_view(a), idx).view(np.float32).reshape(-1, 3)
+
+
+def _rowdot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products (N,) of (N, 3) arrays (``b`` may be (1, 3)); ~2x cheaper than
+    ``np.einsum("ij,ij->i")`` for 3-wide rows."""
+    p = a * b
+    out = p[:, 0] + p[:, 1]
+    out += p[:, 2]
+    return out
 
 
 @dataclass

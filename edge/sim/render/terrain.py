@@ -9,6 +9,7 @@ import numpy as np
 
 from edge.sim.render.common import _WALL_MARGIN_M, _WALL_MIN_M
 from edge.sim.render.lens import _sample, _xf
+from edge.sim.terrainraster import terrain_raster
 
 
 class TerrainMixin:
@@ -55,19 +56,20 @@ class TerrainMixin:
         pad = 150.0
         e0, e1, n0, n1 = e0 - pad, e1 + pad, n0 - pad, n1 + pad
         res = max(0.25, max(e1 - e0, n1 - n0) / 2048.0)
-        ee = e0 + res * np.arange(math.ceil((e1 - e0) / res) + 1)
-        nn = n0 + res * np.arange(math.ceil((n1 - n0) / res) + 1)
-        eg, ng = np.meshgrid(ee, nn)
         ter = self.scene.terrain
-        if hasattr(ter, "height_and_gradient"):                 # one pass over the sums
-            raster = np.stack([np.asarray(a, np.float64)
-                               for a in ter.height_and_gradient(eg, ng)], axis=-1)
+        if hasattr(ter, "height_and_gradient"):   # the raster the LiDAR uses too (shared)
+            shared = terrain_raster(ter, tuple(float(b) for b in self.scene.bounds), pad)
+            raster = shared._hgg
+            e0, n0, res = shared.origin[0], shared.origin[1], shared.res
         else:
+            ee = e0 + res * np.arange(math.ceil((e1 - e0) / res) + 1)
+            nn = n0 + res * np.arange(math.ceil((n1 - n0) / res) + 1)
+            eg, ng = np.meshgrid(ee, nn)
             hgt = np.asarray(ter.height(eg, ng), np.float64)
             nrm = np.asarray(ter.normal(eg, ng), np.float64)
             raster = np.stack([hgt, -nrm[..., 0] / nrm[..., 2], -nrm[..., 1] / nrm[..., 2]],
-                              axis=-1)
-        self._ter_raster = np.ascontiguousarray(raster.astype(np.float32))
+                              axis=-1).astype(np.float32)
+        self._ter_raster = np.ascontiguousarray(raster, np.float32)
         self._ter_height = np.ascontiguousarray(self._ter_raster[..., 0])   # for _height
         self._max_slope = float(np.hypot(raster[..., 1], raster[..., 2]).max()) + 0.02
         self._z_max = float(raster[..., 0].max()) + 0.1
@@ -186,10 +188,14 @@ class TerrainMixin:
 
     def _dapple_at(self, p: np.ndarray) -> np.ndarray:
         """Fraction of the sun reaching points p (N, 3) through the canopy (0..1)."""
+        return self._dapple_xyz(p[:, 0], p[:, 1], p[:, 2])
+
+    def _dapple_xyz(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``_dapple_at`` of points given by their coordinate arrays (N,) each."""
         sun = self._sun
-        lift = np.clip(18.0 - (p[:, 2] - self._z_ref), 0.0, None) / max(float(sun[2]), 0.1)
-        du = ((p[:, 0] + sun[0] * lift) * 10.0).astype(np.int64)
-        dv = ((p[:, 1] + sun[1] * lift) * 10.0).astype(np.int64)
+        lift = np.clip(18.0 - (z - self._z_ref), 0.0, None) / max(float(sun[2]), 0.1)
+        du = ((x + sun[0] * lift) * 10.0).astype(np.int64)
+        dv = ((y + sun[1] * lift) * 10.0).astype(np.int64)
         du &= 511                                     # == % 512 (floor modulo), cheaper
         dv &= 511
         dv <<= 9
