@@ -51,10 +51,10 @@ def test_committed_models_exist_small_and_in_ultralytics_layout():
     for p in (FP32, INT8):
         assert p.is_file() and p.stat().st_size <= 10 * 1024 * 1024
         det = OnnxDetector(p)
-        assert det.layout.task == "detect" and det.layout.input_hw == (320, 320)
+        assert det.layout.task == "detect" and det.layout.input_hw == (640, 640)
         assert det.names == {0: "stem"}
         out = det.session.get_outputs()[0]
-        assert out.shape == [1, 5, 2100]
+        assert out.shape == [1, 5, 8400]      # P3 80x80 + P4 40x40 + P5 20x20
 
 
 def test_edge_detect_finds_the_near_stems_of_a_simulated_jpeg(frame):

@@ -9,9 +9,10 @@ noise, clutter, foliage) and its procedural texture set, which is most of a rend
 time. Each frame is taken from a random pose near a strip road: height 0.5-2.5 m, any heading
 (along the road, oblique, sideways), pitch -15..+20 deg, roll +-8 deg (so stems appear tilted).
 
-Frames are rendered at 640 px wide, letterboxed to ``IMGSZ`` x ``IMGSZ`` (aspect kept, grey 114
+Frames are rendered at ``--render-w`` = 640 px wide, letterboxed to ``--imgsz`` square (320 for
+cycles 1-3, 640 for cycle 4, where a 640-wide frame is used unscaled; aspect kept, grey 114
 padding, centred, as ultralytics letterboxes) and cached as one uint8 array per split:
-``OUT/<split>_images.npy`` (N, IMGSZ, IMGSZ, 3) RGB and ``OUT/<split>_boxes.npy`` (M, 8) float32
+``OUT/<split>_images.npy`` (N, imgsz, imgsz, 3) RGB and ``OUT/<split>_boxes.npy`` (M, 8) float32
 rows ``frame, x1, y1, x2, y2, visible_px, distance_m, scale`` (box in letterboxed input pixels,
 ``visible_px`` in rendered pixels, ``distance_m`` camera to the stem axis at 1.3 m, ``scale`` =
 input px per rendered px). Splits use disjoint scene seeds (train 10000-10059, val 20000-20008,
@@ -21,6 +22,7 @@ interrupted run resumes.
 Usage (from the repository root)::
 
     nice -n 10 python -m models.stem_detector.dataset --out /tmp/detector_data --workers 2
+    nice -n 10 python -m models.stem_detector.dataset --out /tmp/detector_data640 --imgsz 640
 """
 
 from __future__ import annotations
@@ -70,9 +72,11 @@ def _camera_rotation(heading: float, pitch_up: float, roll: float) -> np.ndarray
 _TEXTURES: dict[int, dict] = {}
 
 
-def render_scene(seed: int, style=None, texture_seed: int | None = None, n_frames: int = 20
+def render_scene(seed: int, style=None, texture_seed: int | None = None, n_frames: int = 20,
+                 imgsz: int = IMGSZ, render_w: int = RENDER_W
                  ) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Render ``n_frames`` letterboxed frames of scene ``seed``: (images, boxes, info).
+    """Render ``n_frames`` frames of scene ``seed`` letterboxed to ``imgsz`` x ``imgsz``:
+    (images, boxes, info).
 
     ``style`` (default: drawn from the seed) and ``texture_seed`` (default: the seed) let a group
     of scenes share one style and one texture set."""
@@ -105,19 +109,20 @@ def render_scene(seed: int, style=None, texture_seed: int | None = None, n_frame
         tall_undergrowth_fraction=float(rng.uniform(0.1, 0.6)),
         n_logs=int(rng.integers(0, 10)),
     )
-    w = RENDER_W
-    h = 400 if rng.random() < 0.7 else 480
+    w = render_w
+    k = render_w / RENDER_W        # same scene, camera and poses at any render width
+    h = round((400 if rng.random() < 0.7 else 480) * k)
     hfov = math.radians(rng.uniform(60.0, 100.0))
     fx = w / 2 / math.tan(hfov / 2)
     dist = (float(rng.uniform(-0.2, 0.05)), float(rng.uniform(-0.02, 0.05)), 0.0, 0.0, 0.0)
     calib = CameraCalibration(w, h, fx, fx * float(rng.uniform(0.98, 1.02)),
-                              w / 2 + float(rng.normal(0, 4)), h / 2 + float(rng.normal(0, 4)),
-                              dist)
+                              w / 2 + float(rng.normal(0, 4)) * k,
+                              h / 2 + float(rng.normal(0, 4)) * k, dist)
     if style is None:
         style = RenderStyle.random(rng)
     renderer = CameraRenderer(scene, calib, style=style, seed=seed)
-    scale, nw, nh, px, py = letterbox_params(w, h)
-    images = np.full((n_frames, IMGSZ, IMGSZ, 3), 114, np.uint8)
+    scale, nw, nh, px, py = letterbox_params(w, h, imgsz)
+    images = np.full((n_frames, imgsz, imgsz, 3), 114, np.uint8)
     rows: list[list[float]] = []
     e0, e1, _, _ = scene.bounds
     for i in range(n_frames):
@@ -136,7 +141,8 @@ def render_scene(seed: int, style=None, texture_seed: int | None = None, n_frame
                              math.radians(float(np.clip(rng.normal(0.0, 4.0), -8.0, 8.0))))
         c = np.array([e, n, z + float(rng.uniform(0.5, 2.5))])
         frame = renderer.render(R, c, i)
-        small = cv2.resize(frame.rgb, (nw, nh), interpolation=cv2.INTER_AREA)
+        small = frame.rgb if (nw, nh) == (w, h) else cv2.resize(
+            frame.rgb, (nw, nh), interpolation=cv2.INTER_AREA)
         images[i, py:py + nh, px:px + nw] = small
         for lab in frame.labels:
             x1, y1, x2, y2 = lab.box_xyxy
@@ -148,19 +154,20 @@ def render_scene(seed: int, style=None, texture_seed: int | None = None, n_frame
     return images, boxes, info
 
 
-def _group_job(job: tuple[list[int], str, int]) -> list[str]:
+def _group_job(job: tuple[list[int], str, int, int, int]) -> list[str]:
     """Render a group of scenes (one style, one texture set) into one cache file per scene
     (kept, so an interrupted run resumes)."""
     from edge.sim.camera import RenderStyle
 
-    seeds, folder, n_frames = job
+    seeds, folder, n_frames, imgsz, render_w = job
     style = RenderStyle.random(np.random.default_rng([seeds[0], 0x57]))
     out = []
     for seed in seeds:
         path = Path(folder) / f"{seed}.npz"
         if not path.exists():
             images, boxes, info = render_scene(seed, style, texture_seed=seeds[0],
-                                                n_frames=n_frames)
+                                                n_frames=n_frames, imgsz=imgsz,
+                                                render_w=render_w)
             tmp = path.with_suffix(".tmp.npz")
             np.savez(tmp, images=images, boxes=boxes, info=json.dumps(info))
             tmp.rename(path)
@@ -168,17 +175,17 @@ def _group_job(job: tuple[list[int], str, int]) -> list[str]:
     return out
 
 
-def build_split(name: str, out: Path, workers: int) -> None:
+def build_split(name: str, out: Path, workers: int, imgsz: int = IMGSZ,
+                render_w: int = RENDER_W) -> None:
     first, count = SPLITS[name]
     seeds = list(range(first, first + count))
     t0 = time.time()
     scenes = out / "scenes"
     scenes.mkdir(parents=True, exist_ok=True)
     groups = [seeds[i:i + GROUP] for i in range(0, len(seeds), GROUP)]
+    jobs = [(g, str(scenes), FRAMES[name], imgsz, render_w) for g in groups]
     with Pool(workers) as pool:
-        paths = [p for g in pool.map(_group_job, [(g, str(scenes), FRAMES[name]) for g in groups],
-                                      chunksize=1)
-                 for p in g]
+        paths = [p for g in pool.map(_group_job, jobs, chunksize=1) for p in g]
     images, parts, infos = [], [], []
     for p in paths:
         with np.load(p) as z:
@@ -201,10 +208,15 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/detector_data"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--splits", nargs="+", default=["test", "val", "train"])
+    ap.add_argument("--imgsz", type=int, default=IMGSZ,
+                    help="letterbox size (320: cycles 1-3; 640: cycle 4)")
+    ap.add_argument("--render-w", type=int, default=RENDER_W,
+                    help="render width, px (640: cycles 1-3; 1280: cycle 4, the camera's width, "
+                         "so frames are area-downscaled into the letterbox as at run time)")
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.splits:
-        build_split(name, args.out, args.workers)
+        build_split(name, args.out, args.workers, args.imgsz, args.render_w)
 
 
 if __name__ == "__main__":

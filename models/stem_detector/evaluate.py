@@ -5,8 +5,11 @@ Accuracy sets (both held out from training: other scene seeds, other styles):
 - ``recording``: every ``--every``-th camera frame of a simulated recording with labels
   (``edge simulate --camera on``: 1280 x 800 JPEG frames, ``labels/coco.json``), run exactly as
   the pipeline runs them (decode, letterbox, ONNX, decode, NMS).
-Metrics and the definition of a counted stem: ``models.stem_detector.metrics``. Latency: median
-of ``--runs`` timed ``session.run`` calls on one 320 x 320 input after a warm-up, per model and
+Metrics and the definition of a counted stem: ``models.stem_detector.metrics`` (boxes are
+compared in "reference" pixels, ``metrics.REF_PX`` = 320 px across the letterbox, whatever the
+model's and the cached data's input size, so the counting rule stays 16 x 64 px of a 1280-wide
+frame). Latency: median
+of ``--runs`` timed ``session.run`` calls on one model-sized input after a warm-up, per model and
 thread count (no spinning): wall-clock median, 10th percentile and minimum, and the process CPU
 time per call (on a loaded machine the CPU time of a 1-thread session is the compute it needed,
 without the time spent waiting for a core); and the same for full ``detect()`` calls (letterbox,
@@ -15,7 +18,7 @@ inference, decoding, NMS) on a 1280 x 800 frame.
 Usage::
 
     python -m models.stem_detector.evaluate models/stem_detector.onnx \
-        models/stem_detector_int8.onnx --data /tmp/detector_data \
+        models/stem_detector_int8.onnx --data /tmp/detector_data640 \
         --recording /tmp/pool/cam_s141 --out /tmp/detector_eval.json
 """
 
@@ -31,6 +34,9 @@ import numpy as np
 
 from edge.perception.detector import DetectorConfig, OnnxDetector
 from models.stem_detector import metrics
+
+#: score thresholds of the (recall, precision) sweep in the report
+SWEEP = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4)
 
 
 def recording_set(folder: Path, every: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -71,18 +77,21 @@ def accuracy(det: OnnxDetector, frames, scale: float | None = None) -> dict[str,
     rows = []
     for img, gt in frames:
         found = det.detect(img)
-        s = scale if scale is not None else min(320 / img.shape[1], 320 / img.shape[0])
+        s = scale if scale is not None else min(metrics.REF_PX / img.shape[1],
+                                                metrics.REF_PX / img.shape[0])
         b = np.array([d.box_xyxy for d in found], np.float64).reshape(-1, 4) * s
         sc = np.array([d.score for d in found], np.float64)
         rows.append((b, sc, gt * s))
     out = metrics.summary(rows)
     out["wide_8px"] = metrics.summary(rows, min_w=8.0)
+    out["by_height"] = metrics.by_height(rows)
+    out["sweep"] = {f"{t:.2f}": metrics.recall_precision(rows, t) for t in SWEEP}
     return out
 
 
 def latency(path: Path, threads: int, runs: int, frame: np.ndarray) -> dict[str, float]:
     det = OnnxDetector(path, DetectorConfig(intra_threads=threads, score_threshold=0.25))
-    x = np.random.default_rng(0).random((1, 3, 320, 320), dtype=np.float32)
+    x = np.random.default_rng(0).random((1, 3, *det.layout.input_hw), dtype=np.float32)
     name = det.layout.input_name
     for _ in range(10):
         det.session.run(None, {name: x})
@@ -119,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     images = np.load(args.data / "test_images.npy", mmap_mode="r")
     rows = np.load(args.data / "test_boxes.npy")
+    test_scale = metrics.REF_PX / images.shape[1]     # cached letterbox px -> reference px
     test = []
     for i in range(len(images)):
         gt = rows[rows[:, 0] == i, 1:5].astype(np.float64)
@@ -128,7 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     for path in args.models:
         det = OnnxDetector(path, DetectorConfig(score_threshold=0.001, max_detections=100))
         entry: dict[str, object] = {"bytes": path.stat().st_size,
-                                    "test": accuracy(det, test, scale=1.0)}
+                                    "input_hw": list(det.layout.input_hw),
+                                    "test": accuracy(det, test, scale=test_scale)}
         if rec:
             entry["recording"] = accuracy(det, rec)
         if not args.no_latency:

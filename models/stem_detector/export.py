@@ -1,14 +1,15 @@
 """Export the trained stem detector to ONNX FP32 in the ultralytics detect layout.
 
-Output ``output0``: 1 x 5 x 2100 (cx, cy, w, h in 320 x 320 input pixels, then the sigmoid
-``stem`` score; anchors P3 40x40, P4 20x20, P5 10x10 row-major); input ``images`` 1 x 3 x 320
-x 320 RGB 0..1. Metadata as ultralytics writes it: names, imgsz, stride, task, batch, channels.
+Output ``output0``: 1 x 5 x N (cx, cy, w, h in input pixels, then the sigmoid ``stem`` score;
+anchors P3, P4, P5 row-major: N = 8400 at ``--imgsz 640``, 2100 at 320); input ``images``
+1 x 3 x imgsz x imgsz RGB 0..1 (the network is fully convolutional: any multiple of 32).
+Metadata as ultralytics writes it: names, imgsz, stride, task, batch, channels.
 BatchNorm is folded into the convolutions before export.
 
 Usage::
 
     python -m models.stem_detector.export --weights /tmp/detector_run/best.pt \
-        --out models/stem_detector.onnx
+        --out models/stem_detector.onnx --imgsz 640
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from torch import nn
 
 from models.stem_detector.model import ExportModel, StemNet
 
-IMGSZ = 320
+IMGSZ = 640
 
 
 def fuse(module: nn.Module) -> nn.Module:
@@ -88,8 +89,11 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description="export the stem detector to ONNX")
     ap.add_argument("--weights", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path("models/stem_detector.onnx"))
+    ap.add_argument("--imgsz", type=int, default=IMGSZ, help="square input size, px")
     args = ap.parse_args(argv)
-    export(args.weights, args.out)
+    if args.imgsz % 32:
+        ap.error("--imgsz must be a multiple of 32 (the largest stride)")
+    export(args.weights, args.out, args.imgsz)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)")
 
 

@@ -1,8 +1,11 @@
 """Detection metrics of the stem detector: which stems count, matching, AP (COCO style), recall.
 
-Counted stems (the "ground truth" of every figure in the model card): a stem whose visible box in
-the letterboxed 320 x 320 input is at least ``MIN_W_PX`` = 4 px wide and ``MIN_H_PX`` = 16 px tall
-(16 x 64 px in a 1280 x 800 frame). Smaller stems are "ignored": a detection that matches one
+Counted stems (the "ground truth" of every figure in the model card): a stem whose visible box is
+at least 16 x 64 px in a 1280 x 800 frame (1280 px wide; 1/80 and 1/20 of the frame width). Boxes
+here are in reference pixels, ``REF_PX`` = 320 across the letterboxed frame (a 1280-wide frame
+scaled by 1/4), whatever the model's input size, so the rule is ``MIN_W_PX`` = 4 px wide and
+``MIN_H_PX`` = 16 px tall; callers scale their boxes (IoU does not change with scale): a
+640 x 640 input's boxes by 0.5. Smaller stems are "ignored": a detection that matches one
 (IoU >= the threshold) is neither a true nor a false positive, as COCO treats crowd regions.
 
 AP: per IoU threshold, detections of all frames sorted by score, greedy matching per frame
@@ -12,10 +15,13 @@ at 101 recall points (COCO). mAP50 = AP at IoU 0.5; mAP50-95 = mean AP over IoU 
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from edge.perception.detector import box_iou
 
+REF_PX = 320.0
 MIN_W_PX = 4.0
 MIN_H_PX = 16.0
 
@@ -88,15 +94,62 @@ def summary(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
     aps = [average_precision(frames, t, min_w)[0] for t in np.arange(0.5, 0.96, 0.05)]
     out = {"mAP50": ap50, "mAP50_95": float(np.mean(aps))}
     for name, thr in (("", score_threshold), ("_at_0.1", 0.1)):
-        tp = fp = 0
-        for det, sc, gt in frames:
-            k = sc >= thr
-            c = counted(gt, min_w) if len(gt) else np.zeros(0, bool)
-            st, _ = match_frame(det[k], sc[k], gt, c, 0.5)
-            tp += int((st == 1).sum())
-            fp += int((st == 0).sum())
-        out[f"recall{name}"] = tp / max(n_gt, 1)
-        out[f"precision{name}"] = tp / max(tp + fp, 1)
+        out[f"recall{name}"], out[f"precision{name}"] = recall_precision(frames, thr, min_w)
     out["recall_any_score"] = n_found_any / max(n_gt, 1)
     out.update({"n_stems": n_gt, "n_frames": len(frames)})
+    return out
+
+
+def recall_precision(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                     score_threshold: float, min_w: float = MIN_W_PX) -> tuple[float, float]:
+    """(recall, precision) at IoU 0.5 of the detections scored >= ``score_threshold``."""
+    tp = fp = n_gt = 0
+    for det, sc, gt in frames:
+        k = sc >= score_threshold
+        c = counted(gt, min_w) if len(gt) else np.zeros(0, bool)
+        st, _ = match_frame(det[k], sc[k], gt, c, 0.5)
+        tp += int((st == 1).sum())
+        fp += int((st == 0).sum())
+        n_gt += int(c.sum())
+    return tp / max(n_gt, 1), tp / max(tp + fp, 1)
+
+
+#: visible-height bins (reference px) of ``by_height``: 16-48 px tall is 64-192 px of a 1280 frame
+HEIGHT_BINS = (16.0, 48.0, 96.0, 192.0, float("inf"))
+
+
+def by_height(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+              bins: tuple[float, ...] = HEIGHT_BINS) -> list[dict[str, float]]:
+    """Per visible-height bin of counted stems (reference px): the fraction whose best-IoU
+    detection (any score) reaches IoU 0.5 and 0.3, and the median height ratio (detection /
+    label) of those best matches with IoU >= 0.3 (> 1: boxes too tall)."""
+    best_iou, ratio, heights = [], [], []
+    for det, _sc, gt in frames:
+        if len(gt) == 0:
+            continue
+        c = counted(gt)
+        g = gt[c]
+        if len(g) == 0:
+            continue
+        h = g[:, 3] - g[:, 1]
+        heights.append(h)
+        if len(det) == 0:
+            best_iou.append(np.zeros(len(g)))
+            ratio.append(np.full(len(g), np.nan))
+            continue
+        iou = box_iou(g, det)
+        j = np.argmax(iou, axis=1)
+        best_iou.append(iou[np.arange(len(g)), j])
+        ratio.append((det[j, 3] - det[j, 1]) / h)
+    if not heights:
+        return []
+    hh, bi, ra = np.concatenate(heights), np.concatenate(best_iou), np.concatenate(ratio)
+    out = []
+    for lo, hi in itertools.pairwise(bins):
+        m = (hh >= lo) & (hh < hi)
+        ok = m & (bi >= 0.3)
+        out.append({"h_min": lo, "h_max": hi, "n": int(m.sum()),
+                    "found_iou50": float((bi[m] >= 0.5).mean()) if m.any() else float("nan"),
+                    "found_iou30": float((bi[m] >= 0.3).mean()) if m.any() else float("nan"),
+                    "median_h_ratio": float(np.median(ra[ok])) if ok.any() else float("nan")})
     return out

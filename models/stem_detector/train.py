@@ -7,6 +7,10 @@ boxes. Augmentation (per sample, numpy/OpenCV): random scale 0.5-1.6 and shift o
 canvas, horizontal flip, HSV jitter, grey-world/colour casts, grayscale, blur, noise, random
 occluding patches (partial occlusion) and random JPEG re-compression. Weights: EMA.
 
+The input size follows the cached data (``dataset.py --imgsz``): at 640 the crop (384), the
+smallest trained box, the occluder size and the blur scale with it, so a 640 run sees the same
+content per crop as a 320 run with its 192 crop, at twice the resolution.
+
 Usage (from the repository root; ``nice`` because the cores are shared)::
 
     nice -n 10 python -m models.stem_detector.train --data /tmp/detector_data \
@@ -30,9 +34,10 @@ from torch.nn import functional as F
 from models.stem_detector import metrics
 from models.stem_detector.model import StemNet, anchors, decode_xyxy, flatten
 
-IMGSZ = 320
-CROP = 192          # training crop of the 320 canvas (the network is fully convolutional)
-MIN_TRAIN_W, MIN_TRAIN_H = 1.5, 6.0
+IMGSZ = 320         # reference letterbox size; the cached data may be larger (640: cycle 4)
+CROP = 192          # training crop of the 320 canvas (the network is fully convolutional);
+                    # scaled with the data's size (384 of a 640 canvas) unless --crop is given
+MIN_TRAIN_W, MIN_TRAIN_H = 1.5, 6.0     # smallest trained box at 320, scaled with the data
 
 
 def load_split(data: Path, name: str) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -51,14 +56,16 @@ def load_split(data: Path, name: str) -> tuple[np.ndarray, list[np.ndarray]]:
 def augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, crop: int = CROP
             ) -> tuple[np.ndarray, np.ndarray]:
     """One augmented (crop, crop, 3) uint8 RGB sample (a random window of the rescaled,
-    shifted, flipped 320 canvas) and its kept boxes (K, 4) in that window's pixels."""
+    shifted, flipped square canvas) and its kept boxes (K, 4) in that window's pixels."""
+    size = img.shape[0]
+    k = size / IMGSZ                     # canvas px per reference px
     s = float(np.exp(rng.uniform(np.log(0.5), np.log(1.6))))
-    c = IMGSZ / 2
-    tx = rng.uniform(-0.25, 0.25) * IMGSZ * max(s, 1.0)
-    ty = rng.uniform(-0.2, 0.2) * IMGSZ * max(s, 1.0)
+    c = size / 2
+    tx = rng.uniform(-0.25, 0.25) * size * max(s, 1.0)
+    ty = rng.uniform(-0.2, 0.2) * size * max(s, 1.0)
     flip = rng.random() < 0.5
     a = np.array([[s * (-1 if flip else 1), 0.0, 0.0], [0.0, s, 0.0]])
-    x0, y0 = rng.integers(0, IMGSZ - crop + 1, 2)
+    x0, y0 = rng.integers(0, size - crop + 1, 2)
     a[0, 2] = c - a[0, 0] * c + tx - x0
     a[1, 2] = c - s * c + ty - y0
     out = cv2.warpAffine(img, a, (crop, crop), flags=cv2.INTER_AREA if s < 1 else
@@ -71,7 +78,7 @@ def augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, crop: 
         area0 = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
         b = b.clip(0, crop)
         area1 = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-        keep = ((b[:, 2] - b[:, 0] >= MIN_TRAIN_W) & (b[:, 3] - b[:, 1] >= MIN_TRAIN_H)
+        keep = ((b[:, 2] - b[:, 0] >= MIN_TRAIN_W * k) & (b[:, 3] - b[:, 1] >= MIN_TRAIN_H * k)
                 & (area1 >= 0.3 * np.maximum(area0, 1e-6)))
         b = b[keep]
     # photometric
@@ -86,12 +93,12 @@ def augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, crop: 
         g = cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)
         out = np.repeat(g[..., None], 3, axis=2)
     if rng.random() < 0.25:
-        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.4, 1.3))
+        out = cv2.GaussianBlur(out, (0, 0), rng.uniform(0.4, 1.3) * k)
     if rng.random() < 0.3:
         n = rng.normal(0, rng.uniform(2, 8), out.shape)
         out = (out + n).clip(0, 255).astype(np.uint8)
     for _ in range(int(rng.integers(0, 4))):     # occluders: flat or noisy patches
-        w, h = rng.integers(8, 70, 2)
+        w, h = (rng.integers(8, 70, 2) * k).astype(int)
         px, py = rng.integers(0, crop - 8, 2)
         col = rng.integers(0, 255, 3)
         out[py:py + h, px:px + w] = (col + rng.normal(0, 12, (min(h, crop - py),
@@ -211,7 +218,7 @@ def predict(net: StemNet, images: np.ndarray, batch: int = 32, conf: float = 0.0
     from edge.perception.detector import nms
 
     net.eval()
-    pts, strides = anchors(IMGSZ)
+    pts, strides = anchors(images.shape[1])
     out = []
     for i in range(0, len(images), batch):
         x = torch.from_numpy(np.array(images[i:i + batch])).permute(0, 3, 1, 2).float() / 255
@@ -227,8 +234,10 @@ def predict(net: StemNet, images: np.ndarray, batch: int = 32, conf: float = 0.0
 
 
 def evaluate(net: StemNet, images: np.ndarray, gts: list[np.ndarray]) -> dict[str, float]:
+    """metrics.summary in reference px (``metrics.REF_PX`` across the letterbox)."""
     preds = predict(net, images)
-    return metrics.summary([(b, s, g) for (b, s), g in zip(preds, gts, strict=True)])
+    r = metrics.REF_PX / images.shape[1]
+    return metrics.summary([(b * r, s, g * r) for (b, s), g in zip(preds, gts, strict=True)])
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -249,6 +258,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="box term: GIoU (cycles 1-2) or CIoU (adds centre and aspect terms)")
     ap.add_argument("--box-weight", type=float, default=5.0,
                     help="weight of the box term against the classification BCE")
+    ap.add_argument("--crop", type=int, default=0,
+                    help="square training crop, px (0: 192 scaled with the data's size)")
     ap.add_argument("--init", type=Path, default=None,
                     help="start from these weights (a second, shorter cosine cycle)")
     args = ap.parse_args(argv)
@@ -260,7 +271,9 @@ def main(argv: list[str] | None = None) -> None:
     images, gts = load_split(args.data, "train")
     val_images, val_gts = load_split(args.data, "val")
     images = np.ascontiguousarray(images)
-    gts = [g[((g[:, 2] - g[:, 0]) >= MIN_TRAIN_W) & ((g[:, 3] - g[:, 1]) >= MIN_TRAIN_H)]
+    k = images.shape[1] / IMGSZ
+    crop = args.crop or int(round(CROP * k / 32) * 32)
+    gts = [g[((g[:, 2] - g[:, 0]) >= MIN_TRAIN_W * k) & ((g[:, 3] - g[:, 1]) >= MIN_TRAIN_H * k)]
            for g in gts]
     net = StemNet()
     if args.init is not None:
@@ -275,7 +288,7 @@ def main(argv: list[str] | None = None) -> None:
     steps_per_epoch = len(images) // args.batch
     total = steps_per_epoch * args.epochs
     warm = min(300, total // 10) if args.init is None else min(50, total // 20)
-    pts, strides = anchors(CROP)
+    pts, strides = anchors(crop)
     log = []
     step = 0
     t0 = time.time()
@@ -296,7 +309,7 @@ def main(argv: list[str] | None = None) -> None:
                 done = True
                 break
             idx = perm[it * args.batch:(it + 1) * args.batch]
-            samples = [augment(images[i], gts[i], rng) for i in idx]
+            samples = [augment(images[i], gts[i], rng, crop) for i in idx]
             x, gt, gm = batch_tensors([s[0] for s in samples], [s[1] for s in samples])
             lr = args.lr * (step / warm if step < warm else
                             0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
