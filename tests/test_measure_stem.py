@@ -162,3 +162,31 @@ def test_rings_and_silhouettes_are_per_sweep():
     assert np.nanmean(err_merged) > np.nanmean(err_sweep) + 0.5, (err_merged, err_sweep)
     with pytest.raises(MeasureError):
         measure_stem(dataclasses.replace(both, sweep=sweep[:-1]))
+
+
+def test_candidate_disagreement_is_booked_where_its_parts_belong():
+    """The PDG scale factor (chi2 / dof > 1) inflates the whole combination w^T (C_noise +
+    C_shape) w: its noise share goes to the random part (another scan is another draw, fusion
+    averages it), its shape share to the systematic part; the total is what S^2 gives."""
+    found = 0
+    rng = np.random.default_rng(77)
+    for _ in range(200):
+        points, _ = synth_stem(rng, "ellipse", Defects())
+        obs = measure_stem(points)
+        if not isinstance(obs, StemObservation):
+            continue
+        dof = len(obs.based_on.split("+")) - 1
+        if dof < 1 or obs.features["chi2"] <= 1.5 * dof:
+            continue
+        plain = measure_stem(points, MeasureConfig(scale_by_disagreement=False))
+        d_rand = obs.sigma_dbh_random_cm**2 - plain.sigma_dbh_random_cm**2
+        d_sys = obs.sigma_dbh_systematic_cm**2 - plain.sigma_dbh_systematic_cm**2
+        assert d_rand > 0 and d_sys >= 0, (d_rand, d_sys)
+        # the same observation otherwise: the inflation touches only "fit" and "shape"
+        assert obs.dbh_cm == plain.dbh_cm
+        for stage in ("lidar", "extrinsic", "pose", "segmentation", "correction"):
+            assert obs.budget[stage] == pytest.approx(plain.budget[stage], rel=1e-12)
+        found += 1
+        if found == 3:
+            break
+    assert found == 3, "no candidate set that disagrees beyond its sigmas"

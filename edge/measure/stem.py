@@ -277,9 +277,19 @@ def measure_stem(
     shape_sub = c_shape[np.ix_(idx, idx)]
     var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
     # candidates that agree less well than their sigmas say are evidence of a model discrepancy
-    # beyond the prior (PDG scale factor S^2 = chi2 / dof where > 1), booked on "shape"
+    # beyond the prior (PDG scale factor S^2 = chi2 / dof where > 1). S^2 scales the whole
+    # combination's covariance w^T (C_noise + C_shape) w, so its excess is shared the same way:
+    # the noise share on "fit" (random: another scan's noise is another draw), the shape share on
+    # "shape" (systematic). Booking it all on "shape" made a noisy single sweep's chance
+    # disagreement a floor that fusion never averages down (over-coverage under RTK float,
+    # where sweeps are measured one by one).
     if cfg.scale_by_disagreement and rec.dof >= 1 and rec.chi2 > rec.dof:
-        var["shape"] += (rec.chi2 / rec.dof - 1) * rec.sigma**2
+        excess = rec.chi2 / rec.dof - 1
+        noise_sub = c_noise[np.ix_(idx, idx)]
+        v_noise, v_shape = float(w @ noise_sub @ w), float(w @ shape_sub @ w)
+        share = v_noise / max(v_noise + v_shape, 1e-12)
+        var["fit"] += excess * share * rec.sigma**2
+        var["shape"] += excess * (1 - share) * rec.sigma**2
     # correlated pairs bounded by (C_i + C_j) / 2 (S_i S_j + S_j S_i <= C_i + C_j)
     for stage, attr in (("lidar", "cov_lidar"), ("fit", "cov_fit")):
         cov[stage] = sum(

@@ -4,7 +4,8 @@ Stages (the names of StemObservation.budget / position_budget):
 - lidar: range and beam-angle noise and azimuth quantisation propagated through each candidate
   (circle: sandwich covariance of the per-point sigmas; extreme: the silhouette-angle algebra).
 - fit: the residual scatter beyond that noise (mixed pixels, bark, clutter kept by the robust loss),
-  i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero.
+  i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero; plus the noise share of the
+  candidates' disagreement beyond their sigmas (the PDG scale factor, see shape).
 - shape: model discrepancy of a circle for a real stem. A section r(phi) = R (1 + sum_k a_k
   cos(k (phi - phi_k))) has a tape DBH = girth / pi. Its caliper width from one side deviates from
   that linearly in a_k (Cauchy: the mean over directions is exact), and so does a circle fitted
@@ -14,7 +15,9 @@ Stages (the names of StemObservation.budget / position_budget):
   ovality, i.e. diameter ratios around 1.1, and 0.015 / 0.015 / 0.01 for 3..5 lobes).
   Added to it: the evidence of the data, a coherent outline deviation of rms e (the residual rms
   beyond noise, significance-thresholded) moves a fitted circle's radius by about e, and the
-  taper times the ground-height sigma.
+  taper times the ground-height sigma; and the shape share of the candidates' disagreement
+  beyond their sigmas (S^2 = chi2 / dof > 1 scales w^T (C_noise + C_shape) w: the excess is split
+  between fit and shape in the proportion of those two parts).
 - extrinsic: rig calibration: lever-arm sigmas and the yaw sigma times the stem's range across the
   line of sight, roll/pitch times the height difference; DBH only through the height error (taper).
 - segmentation: sigma_DBH = seg_dbh_gain x (1 - IoU) x DBH and sigma_pos = seg_pos_gain x (1 -

@@ -10,6 +10,9 @@ the path. Figures (cm): MAE, RMSE, R2, MRE (%), bias, and the 95 % DBH coverage.
 baseline, same weights and sigmas).
 
     python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
+
+With ``--by-arc`` it prints the per-observation table of the one-sided test instead: circle fit,
+reconciled and corrected DBH MAE / bias by the arc the circle fit covers (model card README).
 """
 
 from __future__ import annotations
@@ -57,6 +60,42 @@ def figures(est: np.ndarray, true: np.ndarray, sig: np.ndarray | None = None) ->
     return out
 
 
+ARC_BINS_DEG = ((0.0, 120.0), (120.0, 150.0), (150.0, 360.0), (0.0, 360.0))
+
+
+def by_arc(runs, config, cache, corrector) -> list[dict]:
+    """Per observation (dataset.rows_of: each matched to its true tree), by the arc the circle
+    fit covers: MAE and bias (cm) of the plain circle fit, the reconciled (uncorrected) DBH and
+    the corrected one, and their MAE ratios to the circle fit's (the issue's one-sided test)."""
+    from dataset import rows_of
+
+    from edge.measure.correction import model_inputs
+
+    rows = [r for run in runs for r in rows_of(run, config, cache)]
+    if not rows:
+        return []
+    true = np.array([r["true_dbh_cm"] for r in rows])
+    unc = np.array([r["uncorrected_dbh_cm"] for r in rows])
+    circ = np.array([r["circle_dbh_cm"] for r in rows])
+    arc = np.array([r["arc_deg"] for r in rows])
+    x = np.stack([model_inputs(u, r) for u, r in zip(unc, rows, strict=True)])
+    mu, _, _ = corrector.predict(x)
+    out = []
+    for lo, hi in ARC_BINS_DEG:
+        m = (arc >= lo) & (arc < hi + 1e-9)
+        if not m.any():
+            continue
+        row: dict[str, float] = {"arc_low_deg": lo, "arc_high_deg": hi, "n": int(m.sum())}
+        for key, est in (("circle", circ), ("reconciled", unc), ("corrected", unc + mu)):
+            e = est[m] - true[m]
+            row[f"{key}_mae_cm"] = float(np.mean(np.abs(e)))
+            row[f"{key}_bias_cm"] = float(np.mean(e))
+        for key in ("reconciled", "corrected"):
+            row[f"{key}_over_circle"] = row[f"{key}_mae_cm"] / row["circle_mae_cm"]
+        out.append(row)
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
@@ -66,10 +105,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cache", type=Path, default=None, help="dataset.py --cache folder")
     ap.add_argument("--inventories", type=Path, default=None,
                     help="also write DIR/<run>_<circle|off|on>.csv (inventory.csv format)")
+    ap.add_argument("--by-arc", action="store_true",
+                    help="per-observation table by circle-fit arc instead (one-sided views)")
     args = ap.parse_args(argv)
     base = EdgeConfig()
     config = replace(base, measure=replace(base.measure, correction_enabled=False))
     corrector = corrector_for(True, args.model)
+    if args.by_arc:
+        table = by_arc(args.runs, config, args.cache, corrector)
+        text = json.dumps({"runs": [r.name for r in args.runs], "by_arc": table}, indent=1)
+        if args.out:
+            args.out.write_text(text + "\n")
+        print(text)
+        return
     pooled: dict[str, list] = {"circle": [], "off": [], "on": []}
     per_run: dict[str, dict] = {}
     for run in args.runs:
