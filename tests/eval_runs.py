@@ -149,7 +149,12 @@ def parse_sets(items: list[str]) -> dict[str, object]:
         if not hasattr(defaults, key):
             raise SystemExit(f"--set {item}: FusionConfig has no field {key!r}")
         kind = type(getattr(defaults, key))
-        out[key] = value if kind is str else kind(float(value)) if kind is int else kind(value)
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"--set {item}: {key} takes true or false")
+            out[key] = value.lower() in ("true", "1")
+        else:
+            out[key] = value if kind is str else kind(float(value)) if kind is int else kind(value)
     return out
 
 

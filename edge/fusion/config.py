@@ -40,6 +40,19 @@ class FusionConfig:
     dbh_filter: which estimator gives a tree's reported DBH: "fusion" (the Kalman filter with the
         systematic floor, the default) or one of the paper's temporal filters.
     unit_id: the id of this unit (vehicle) in the inventory's ``units`` column.
+    correlated_gate: gate a tentative track with the GNSS bias it shares with the observation
+        taken off (edge.fusion.track.Track.innovation_systematic): under RTK float the bias is
+        common to a stem's scans a moment apart, so confirmation needs readings that agree to
+        within the noise and the other systematic parts, where both floors in full give a gate
+        about 1 m wide that chains an undergrowth bush's scattered readings into a "stem". A
+        confirmed tree keeps the full gate (its readings drift with the GNSS over a pass).
+        False: the full gate for every track.
+    shadow_overlap: also hide a confirmed track whose centre lies on the rim of the stem of a
+        track with more observations, outside it by no more than their random errors and the
+        GNSS drift between their scans explain (chi-square 1 dof at ``merge_probability``;
+        edge.fusion.track.drift_offset_covariance): partial arcs of a thick stem put on its
+        rim by the drift of their few scans. Without drift (RTK fixed: tau infinite) only the
+        random errors are left, and the rule is the plain inside rule within a few mm.
     """
 
     gate_probability: float = 0.9999
@@ -52,6 +65,8 @@ class FusionConfig:
     process_sigma_dbh_cm: float = 0.005
     dbh_filter: DbhFilterName = "fusion"
     unit_id: str = "local"
+    correlated_gate: bool = True
+    shadow_overlap: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

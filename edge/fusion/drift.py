@@ -35,6 +35,8 @@ import numpy as np
 _NS = 1e9
 #: candidate correlation times (s) for the per-tree solve; the top one stands for "infinite"
 TAU_GRID_S = np.geomspace(0.25, 1.0e5, 160)
+#: every 13th grid index and the last: the coarse pass of DriftMoments.tau_s
+_COARSE = np.unique(np.append(np.arange(0, TAU_GRID_S.size, 13), TAU_GRID_S.size - 1))
 #: a tree informs tau only with at least this many observations
 MIN_OBS_FOR_TAU = 10
 
@@ -67,6 +69,45 @@ def gm_average_factor(
         cross = (w[None, 1:] * np.exp(running[:, :-1] - a[:, 1:])).sum(axis=1)
         out[finite] = np.sum(w**2) + 2.0 * cross
     return float(out[0]) if scalar else out
+
+
+def gm_cross_factor(
+    t_a_ns: np.ndarray,
+    w_a: np.ndarray,
+    t_b_ns: np.ndarray,
+    w_b: np.ndarray,
+    tau_s: float,
+) -> float:
+    """The correlation factor of two weighted means of one Gauss-Markov process:
+    K_ab = sum_ij wa_i wb_j exp(-|ta_i - tb_j| / tau) with each weight vector normalised to sum
+    1 (times int64 ns, any order; tau in s; 1 for an infinite tau). With one sample on one side
+    it is the mean correlation of that sample with the other side's samples; K_aa is
+    :func:`gm_average_factor`. The GNSS error of mean a minus that of mean b then has the
+    covariance C (K_aa + K_bb - 2 K_ab).
+
+    O((n_a + n_b) log n_b): running log-sum-exps over b sorted by time, one forward (samples of
+    b before each a) and one backward (after)."""
+    if not math.isfinite(tau_s):
+        return 1.0
+    ta = np.asarray(t_a_ns, dtype=np.int64)
+    tb = np.asarray(t_b_ns, dtype=np.int64)
+    if ta.size == 0 or tb.size == 0:
+        return 0.0
+    wa = np.asarray(w_a, dtype=np.float64)
+    wb = np.asarray(w_b, dtype=np.float64)
+    wa = wa / wa.sum()
+    order = np.argsort(tb, kind="stable")
+    tb, wb = tb[order], wb[order] / wb.sum()
+    t0 = min(int(ta.min()), int(tb[0]))
+    a = (ta - t0).astype(np.float64) / _NS / tau_s
+    b = (tb - t0).astype(np.float64) / _NS / tau_s
+    log_wb = np.log(np.maximum(wb, 1e-300))
+    fwd = np.logaddexp.accumulate(log_wb + b)  # log sum_{j<=k} wb_j exp(b_j)
+    bwd = np.logaddexp.accumulate((log_wb - b)[::-1])[::-1]  # log sum_{j>=k} wb_j exp(-b_j)
+    k = np.searchsorted(tb, ta, side="right")  # b samples before (or at) each a sample
+    before = np.where(k > 0, np.exp(fwd[np.maximum(k - 1, 0)] - a), 0.0)
+    after = np.where(k < tb.size, np.exp(bwd[np.minimum(k, tb.size - 1)] + a), 0.0)
+    return float(np.sum(wa * (before + after)))
 
 
 @dataclass
@@ -160,12 +201,21 @@ class DriftMoments:
         excess = self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
         if c <= 0.0 or excess <= 0.0:
             return math.inf
-        k = np.asarray(gm_average_factor(t_ns, TAU_GRID_S))
-        predicted = c * (1.0 - k)  # decreasing in tau
-        above = np.flatnonzero(predicted >= excess)
-        if above.size == 0:
+        # c (1 - K(tau)) decreases with tau: the last grid tau whose prediction reaches the
+        # excess, found on a coarse subgrid and then between its two neighbours (the same index
+        # as a search of the whole grid, at a sixth of the cost)
+        def last_above(index: np.ndarray) -> int | None:
+            predicted = c * (1.0 - np.asarray(gm_average_factor(t_ns, TAU_GRID_S[index])))
+            above = np.flatnonzero(predicted >= excess)
+            return int(index[above[-1]]) if above.size else None
+
+        i = last_above(_COARSE)
+        if i is None:
             return float(TAU_GRID_S[0])
-        i = int(above[-1])
+        if i < TAU_GRID_S.size - 1:
+            nxt = int(_COARSE[np.searchsorted(_COARSE, i, side="right")])
+            fine = last_above(np.arange(i + 1, nxt))
+            i = i if fine is None else fine
         return math.inf if i == TAU_GRID_S.size - 1 else float(TAU_GRID_S[i])
 
     # -- persistence ----------------------------------------------------------------------------

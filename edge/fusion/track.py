@@ -42,7 +42,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from edge.fusion.config import FusionConfig
-from edge.fusion.drift import DriftMoments, gm_average_factor
+from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
@@ -186,6 +186,8 @@ class Track:
         self.units = units
         #: moments for the GNSS drift model (None: no GNSS-bias covariance was given)
         self.drift = drift
+        #: ((n_obs, tau), K) of the last gnss_average_factor call (derived, never stored)
+        self._k_cache: tuple[tuple[int, float], float] | None = None
 
     @classmethod
     def start(
@@ -255,8 +257,42 @@ class Track:
         covering 0.93 against 0.95 with the position weights and 0.91 with equal weights)."""
         if self.drift is None or not math.isfinite(gnss_tau_s):
             return 1.0
+        key = (self.n_obs, float(gnss_tau_s))
+        if self._k_cache is None or self._k_cache[0] != key:
+            t, w = self.gnss_weights()
+            self._k_cache = (key, float(gm_average_factor(t, gnss_tau_s, w)))
+        return self._k_cache[1]
+
+    def gnss_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t_ns int64, weight) of each observation in the GNSS averaging: the DBH random
+        information 1 / sigma^2 (see :meth:`gnss_average_factor`)."""
         t, _, sigmas = self.dbh_sequence
-        return float(gm_average_factor(t, gnss_tau_s, 1.0 / np.maximum(sigmas, 1e-9) ** 2))
+        return t, 1.0 / np.maximum(sigmas, 1e-9) ** 2
+
+    def innovation_systematic(
+        self,
+        s_obs: np.ndarray,
+        t_ns: int,
+        gnss_bias_cov_en: np.ndarray | None,
+        gnss_tau_s: float,
+    ) -> np.ndarray:
+        """(3, 3) systematic share of the covariance of (observation - this track's state), for
+        gating: the observation's systematic ``s_obs`` plus this track's :meth:`floor`, less
+        twice the GNSS bias the two have in common. The GNSS error of an observation at t_ns is
+        b(t), the track's the weighted mean of b(t_i) over its observations; their covariance is
+        rho C with rho = sum_i w_i exp(-|t - t_i| / tau) (edge.fusion.drift.gm_cross_factor), so
+        an observation a scan after the last one shares nearly all of the bias with the track
+        and the gate is only as wide as the noise and the other systematic parts (shape,
+        heading, extrinsics, taken as independent: conservative). Without drift moments or a
+        GNSS-bias covariance both floors are added in full (the old, widest gate)."""
+        if self.drift is None or gnss_bias_cov_en is None:
+            return self.s_systematic + s_obs
+        s = self.floor(gnss_tau_s) + s_obs
+        t, w = self.gnss_weights()
+        rho = gm_cross_factor(np.array([t_ns], dtype=np.int64), np.ones(1), t, w, gnss_tau_s)
+        common = rho * 0.5 * (np.asarray(gnss_bias_cov_en, np.float64) + self.drift.mean_c)
+        s[:2, :2] = psd_clip(s[:2, :2] - 2.0 * common)
+        return s
 
     def floor(self, gnss_tau_s: float = math.inf) -> np.ndarray:
         """(3, 3) reported systematic floor: :attr:`s_systematic` with the GNSS share of its
@@ -388,6 +424,29 @@ class Track:
             last_seen_ns=self.last_seen_ns,
             units=self.units,
         )
+
+
+def drift_offset_covariance(a: Track, b: Track, gnss_tau_s: float) -> np.ndarray:
+    """(2, 2) covariance (m^2) of the horizontal offset between two tracks' estimates that their
+    random errors and the GNSS drift between their observation times give: P_a + P_b + C (K_aa
+    + K_bb - 2 K_ab), C the mean GNSS-bias covariance of the two, K the correlation factors of
+    their weighted observation times (edge.fusion.drift.gm_cross_factor). Two tracks seen in
+    the same scans share their GNSS error and keep only the random part; a track seen for a
+    second while the other was averaged over a pass carries the drift of that second. The
+    other systematic parts (shape, heading, extrinsics) are left out: a partial arc's shape
+    error is what puts a bad reading where it is. Zero drift share when either track has no
+    drift moments or tau is infinite."""
+    p = a.p_random[:2, :2] + b.p_random[:2, :2]
+    if a.drift is None or b.drift is None or not math.isfinite(gnss_tau_s):
+        return p
+    ta, wa = a.gnss_weights()
+    tb, wb = b.gnss_weights()
+    share = (
+        a.gnss_average_factor(gnss_tau_s)
+        + b.gnss_average_factor(gnss_tau_s)
+        - 2.0 * gm_cross_factor(ta, wa, tb, wb, gnss_tau_s)
+    )
+    return p + max(share, 0.0) * 0.5 * (a.drift.mean_c + b.drift.mean_c)
 
 
 def _tokens(based_on: str, source: str) -> tuple[str, ...]:

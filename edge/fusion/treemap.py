@@ -4,9 +4,12 @@ Per batch (one scan's observations):
 1. Gating. For each observation only tracks within ``search_radius_m`` are candidates (a grid hash
    with that cell size, so the cost does not grow with the number of trees). A pair passes when
    the squared Mahalanobis distance on (east, north, dbh) is within the chi-square (3 dof) gate of
-   ``gate_probability``. The gate covariance is P + Q + R_new + S_new + S_track: the systematic
-   parts are treated as independent for gating, which is conservative (a drifting pose bias or a
-   view-dependent shape bias does not split a tree).
+   ``gate_probability``. The gate covariance of a confirmed tree is P + Q + R_new + S_new +
+   S_track: the systematic parts are treated as independent, which is conservative (a drifting
+   pose bias or a view-dependent shape bias does not split a tree). A tentative track's gate
+   (``correlated_gate``) takes off the GNSS bias it shares with the observation (a scan apart
+   nearly all of it; Track.innovation_systematic): confirmation needs readings that agree to the
+   noise, so an undergrowth bush's scattered readings rarely chain into a "stem" under RTK float.
 2. Assignment. One ``scipy.optimize.linear_sum_assignment`` over the gated squared distances per
    batch, so one scan's observation goes to at most one tree and vice versa.
 3. Updates of assigned tracks; a new tentative track for each unassigned observation.
@@ -18,8 +21,10 @@ Per batch (one scan's observations):
 6. Output: two confirmed tracks whose centres lie inside one another's stem (distance below the
    larger radius) cannot be two stems, whatever their DBH: the one with fewer observations is a
    bad reading of the other (a partial arc or a branch at the stem: half the DBH at the same
-   place) and is not reported (:meth:`TreeMap.shadowed`). Both tracks are kept and keep
-   growing, so the choice follows the evidence and no observation is lost.
+   place) and is not reported (:meth:`TreeMap.shadowed`); with ``shadow_overlap`` also one whose
+   centre lies on the other's rim within what the GNSS drift between their scans explains. Both
+   tracks are kept and keep growing, so the choice follows the evidence and no observation is
+   lost.
 7. Output: the GNSS bias drifts (edge.fusion.drift): given each batch's GNSS-bias covariance,
    the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
    and each tree's floor keeps only the share of the bias its observation times do not average.
@@ -48,6 +53,7 @@ from edge.fusion.track import (
     Track,
     TrackStatus,
     TreeEstimate,
+    drift_offset_covariance,
     observation_vector,
     random_covariance,
     systematic_covariance,
@@ -148,6 +154,9 @@ class TreeMap:
         self._dirty: set[int] = set()
         self._removed: set[int] = set()
         self._tentative: set[int] = set()
+        #: track id -> (n_obs, its own tau, informative): derived from the track, never stored
+        self._tau_cache: dict[int, tuple[int, float, bool]] = {}
+        self.overlap_d2 = float(chi2.ppf(self.config.merge_probability, 1))
 
     # -- state access (used by the store) -------------------------------------------------------
     def tracks(self) -> list[Track]:
@@ -164,6 +173,7 @@ class TreeMap:
         """Replace the state with stored tracks and counters."""
         self._tracks = {}
         self._tentative = set()
+        self._tau_cache = {}
         self._grid = _Grid(self.config.search_radius_m)
         for track in tracks:
             self._tracks[track.track_id] = track
@@ -220,7 +230,10 @@ class TreeMap:
             )
             now = max(o.t_ns for o in batch)
             self.clock_ns = now if self.clock_ns is None else max(self.clock_ns, now)
-            assigned = self._associate(batch)
+            tau = math.inf
+            if self.config.correlated_gate and gnss_bias_cov_en is not None:
+                tau = self.gnss_bias_tau_s()
+            assigned = self._associate(batch, gnss_bias_cov_en, tau)
             for i, obs in enumerate(batch):
                 track_id = assigned.get(i)
                 if track_id is None:
@@ -250,8 +263,17 @@ class TreeMap:
             if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED
         )
 
-    def _associate(self, batch: Sequence[StemObservation]) -> dict[int, int]:
-        """Batch index -> track id, by gate and one global assignment."""
+    def _associate(
+        self,
+        batch: Sequence[StemObservation],
+        gnss_bias_cov_en: np.ndarray | None = None,
+        gnss_tau_s: float = math.inf,
+    ) -> dict[int, int]:
+        """Batch index -> track id, by gate and one global assignment (with
+        ``config.correlated_gate`` the batch's GNSS-bias covariance and the map's correlation
+        time take the GNSS bias a tentative track shares with the observation off its gate:
+        Track.innovation_systematic; a confirmed tree keeps the full, drift-proof gate)."""
+        bias = gnss_bias_cov_en if self.config.correlated_gate else None
         pairs_obs: list[int] = []
         pairs_track: list[int] = []
         for i, obs in enumerate(batch):
@@ -268,9 +290,13 @@ class TreeMap:
             [
                 t.p_random
                 + t.process_noise(o.t_ns, self.config)
-                + t.s_systematic
                 + random_covariance(o)
-                + systematic_covariance(o)
+                + t.innovation_systematic(
+                    systematic_covariance(o),
+                    o.t_ns,
+                    bias if t.status is TrackStatus.TENTATIVE else None,
+                    gnss_tau_s,
+                )
                 for t, o in zip(tracks, obs_list, strict=True)
             ]
         )
@@ -350,6 +376,7 @@ class TreeMap:
 
     def _remove(self, track_id: int) -> None:
         del self._tracks[track_id]
+        self._tau_cache.pop(track_id, None)
         self._tentative.discard(track_id)
         self._grid.remove(track_id)
         self._removed.add(track_id)
@@ -370,19 +397,46 @@ class TreeMap:
     def gnss_bias_tau_s(self) -> float:
         """The GNSS bias's correlation time (s) read from the confirmed trees' scatter
         (:func:`edge.fusion.drift.map_tau_s`); inf when no tree tells (then K = 1)."""
-        items = [
-            (t.drift, t.dbh_sequence[0])
-            for t in self.tracks()
-            if t.status is TrackStatus.CONFIRMED and t.drift is not None
-        ]
-        return map_tau_s(items)
+        taus = []
+        for track_id in sorted(self._tracks):
+            t = self._tracks[track_id]
+            if t.status is not TrackStatus.CONFIRMED or t.drift is None:
+                continue
+            cached = self._tau_cache.get(track_id)
+            if cached is None or cached[0] != t.n_obs:
+                tau = map_tau_s([(t.drift, t.dbh_sequence[0])])
+                cached = (t.n_obs, tau, t.drift.informative())
+                self._tau_cache[track_id] = cached
+            if cached[2]:
+                taus.append(cached[1])
+        return float(np.median(np.array(taus))) if taus else math.inf
+
+    def _on_rim(self, weak: Track, strong: Track, distance_m: float, tau_s: float) -> bool:
+        """Whether the weaker track's centre lies inside the stronger's stem or outside it by no
+        more than their random errors and the GNSS drift between their observation times
+        explain (:func:`drift_offset_covariance` along the line between them, chi-square 1 dof
+        at ``merge_probability``): a partial-arc reading's centre lies inside the stem it is a
+        piece of, until the drift of its few scans moves it."""
+        excess = distance_m - max(strong.x[2], 0.0) / 200.0
+        if excess <= 0.0:
+            return True
+        u = (weak.x[:2] - strong.x[:2]) / distance_m
+        var = float(u @ drift_offset_covariance(weak, strong, tau_s) @ u)
+        var += (strong.p_random[2, 2] + strong.s_systematic[2, 2]) / 200.0**2
+        return excess * excess <= self.overlap_d2 * var
 
     def shadowed(self) -> list[int]:
         """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed track
-        with more observations (ties: the lower id wins), or has such a track inside its own."""
+        with more observations (ties: the lower id wins), or has such a track inside its own;
+        with ``config.shadow_overlap`` also when it lies on the rim of such a stem within
+        what the GNSS drift between the two tracks' scans explains (:meth:`_on_rim`): partial
+        arcs of a thick stem seen in a few scans whose GNSS error the stem's average over its
+        pass does not share. A small stem touching a thick one, seen in the same scans, shares
+        their GNSS error and stays a tree."""
         confirmed = {
             t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED
         }
+        tau = self.gnss_bias_tau_s() if self.config.shadow_overlap else math.inf
         out: set[int] = set()
         for track_id in sorted(confirmed):
             a = confirmed[track_id]
@@ -391,8 +445,12 @@ class TreeMap:
                 if b is None or other_id <= track_id:
                     continue
                 distance = math.hypot(a.x[0] - b.x[0], a.x[1] - b.x[1])
-                if distance < max(a.x[2], b.x[2], 0.0) / 200.0:
-                    weaker = b if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) else a
+                inside = distance < max(a.x[2], b.x[2], 0.0) / 200.0
+                weaker, stronger = (b, a) if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) \
+                    else (a, b)
+                if inside or (
+                    self.config.shadow_overlap and self._on_rim(weaker, stronger, distance, tau)
+                ):
                     out.add(weaker.track_id)
         return sorted(out)
 
