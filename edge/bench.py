@@ -90,14 +90,25 @@ def bench_detector_figures(runs: int = 50) -> dict[str, Any] | None:
 
 
 def _replay_figures(recording: Path, out: Path, camera: bool) -> dict[str, Any]:
+    import time
+
     from edge.pipeline.run import run_replay
 
+    def children_cpu_s() -> float:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    cpu0, child0 = time.process_time(), children_cpu_s()
     report = run_replay(recording, out, camera=camera, progress=False, fresh=True).report
     n_obs = report["counts"]["observations"]
     measure = report["timings_s"].get("measure", {}).get("total", 0.0)
     return {
         "wall_s": report["wall_s"],
         "realtime_factor": report["realtime_factor"],
+        # CPU seconds of this process and of the measurement workers (less load-sensitive than
+        # the wall time where other work shares the cores)
+        "cpu_s_main": time.process_time() - cpu0,
+        "cpu_s_workers": children_cpu_s() - child0,
         "observations": n_obs,
         "measure_ms_per_observation": 1000 * measure / n_obs if n_obs else None,
         "stage_seconds": {k: v["total"] for k, v in report["timings_s"].items()},

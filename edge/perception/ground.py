@@ -9,7 +9,7 @@ Frame: site ENU metres.
 from __future__ import annotations
 
 import statistics
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,16 +27,77 @@ _OFFSET = 1 << 31
 
 
 def _keys(i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """One int64 key per (i, j) cell, for fast 1-D grouping."""
+    """One int64 key per (i, j) cell, for fast 1-D grouping (it wraps: unique, not ordered)."""
     return (i + _OFFSET) * (1 << 32) + (j + _OFFSET)
 
 
-@dataclass
+def _key(i: int, j: int) -> int:
+    """_keys of one cell, in Python ints (the same int64 value)."""
+    k = ((i + _OFFSET) * (1 << 32) + (j + _OFFSET)) & ((1 << 64) - 1)
+    return k - (1 << 64) if k >= 1 << 63 else k
+
+
+def _dense_cells(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Cells of N points as (unique i, unique j, (N,) index of each point's cell) by a dense
+    grid over their bounding box, without sorting; None when that box is too large."""
+    i_lo, j_lo = int(i.min()), int(j.min())
+    width = int(j.max()) - j_lo + 1
+    size = (int(i.max()) - i_lo + 1) * width
+    if size > 1 << 22:
+        return None
+    flat = (i - i_lo) * width + (j - j_lo)
+    present = np.zeros(size, bool)
+    present[flat] = True
+    ids = np.flatnonzero(present)
+    lookup = np.empty(size, np.int64)
+    lookup[ids] = np.arange(len(ids))
+    return ids // width + i_lo, ids % width + j_lo, lookup[flat]
+
+
 class GroundMap:
-    config: GroundConfig = field(default_factory=GroundConfig)
-    _samples: dict[tuple[int, int], list[float]] = field(default_factory=dict)
-    _height: dict[tuple[int, int], float] = field(default_factory=dict)
-    _dirty: set[tuple[int, int]] = field(default_factory=set)
+    """Per-cell samples in ring buffers (one row per cell, the ``max_samples`` most recent scans'
+    low quantiles); a cell's median is recomputed, for all cells asked at once, only when it
+    got a new sample since it was last asked."""
+
+    def __init__(self, config: GroundConfig | None = None) -> None:
+        self.config = config or GroundConfig()
+        self._row: dict[int, int] = {}  # cell key (_keys) -> row
+        self._sorted_keys = np.zeros(0, np.int64)  # the same, as sorted arrays
+        self._sorted_rows = np.zeros(0, np.int64)
+        cap, m = 1024, self.config.max_samples
+        self._buf = np.empty((cap, m))
+        self._count = np.zeros(cap, np.int64)  # samples ever added per row
+        self._median = np.full(cap, np.nan)
+        self._dirty = np.zeros(cap, bool)
+
+    def _rows(self, keys: np.ndarray, create: bool) -> np.ndarray:
+        """Row per cell key (-1 where the cell has no data and ``create`` is false; with
+        ``create`` the keys must be distinct). Looked up in the sorted key array."""
+        sk = self._sorted_keys
+        pos = np.searchsorted(sk, keys)
+        hit = pos < len(sk)
+        hit[hit] = sk[pos[hit]] == keys[hit]
+        rows = np.full(len(keys), -1, np.int64)
+        rows[hit] = self._sorted_rows[pos[hit]]
+        if create and (new := np.flatnonzero(~hit)).size:
+            n0 = len(self._row)
+            rows[new] = np.arange(n0, n0 + len(new))
+            self._row.update(zip(keys[new].tolist(), rows[new].tolist(), strict=True))
+            order = np.argsort(keys[new])
+            at = np.searchsorted(sk, keys[new][order])
+            self._sorted_keys = np.insert(sk, at, keys[new][order])
+            self._sorted_rows = np.insert(self._sorted_rows, at, rows[new][order])
+            if n0 + len(new) > len(self._count):
+                self._grow(n0 + len(new))
+        return rows
+
+    def _grow(self, need: int) -> None:
+        cap = max(need, 2 * len(self._count))
+        extra = cap - len(self._count)
+        self._buf = np.concatenate([self._buf, np.empty((extra, self._buf.shape[1]))])
+        self._count = np.concatenate([self._count, np.zeros(extra, np.int64)])
+        self._median = np.concatenate([self._median, np.full(extra, np.nan)])
+        self._dirty = np.concatenate([self._dirty, np.zeros(extra, bool)])
 
     def add_scan(self, xyz: np.ndarray) -> None:
         """Add one scan's points (N, 3), site ENU. Only their low quantile per cell is used, so
@@ -46,26 +107,85 @@ class GroundMap:
         c = self.config
         ij = np.floor(xyz[:, :2] / c.cell_m).astype(np.int64)
         key = _keys(ij[:, 0], ij[:, 1])
-        order = np.lexsort((xyz[:, 2], key))
-        key, z, ij = key[order], xyz[order, 2], ij[order]
+        # grouped by cell, heights ascending within a cell (which cell comes first and the order
+        # of equal heights do not matter): a sort by height, then a stable radix sort by a
+        # compact cell index where the scan's cells fit 16 bits (else one lexsort)
+        i_lo, j_lo = ij.min(axis=0)
+        width = int(ij[:, 1].max() - j_lo) + 1
+        if (int(ij[:, 0].max() - i_lo) + 1) * width <= 1 << 16:
+            cell = ((ij[:, 0] - i_lo) * width + (ij[:, 1] - j_lo)).astype(np.uint16)
+            by_z = np.argsort(xyz[:, 2])
+            order = by_z[np.argsort(cell[by_z], kind="stable")]
+        else:
+            order = np.lexsort((xyz[:, 2], key))
+        key, z = key[order], xyz[order, 2]
         starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
         counts = np.diff(np.append(starts, len(z)))
         keep = counts >= c.min_points
         picks = starts[keep] + (counts[keep] * c.quantile).astype(np.int64)
-        for cell, value in zip(
-            map(tuple, ij[starts[keep]].tolist()), z[picks].tolist(), strict=True
-        ):
-            samples = self._samples.setdefault(cell, [])
-            samples.append(value)
-            del samples[: -c.max_samples]
-            self._dirty.add(cell)
+        rows = self._rows(key[starts[keep]], create=True)  # unique: one sample per cell
+        self._buf[rows, self._count[rows] % c.max_samples] = z[picks]
+        self._count[rows] += 1
+        self._dirty[rows] = True
+
+    def _heights_of(self, rows: np.ndarray) -> np.ndarray:
+        """Ground (m) of cell rows (-1: NaN): the median of each cell's samples (exactly
+        statistics.median's), recomputed where the cell is dirty."""
+        ok = rows >= 0
+        dirty = np.unique(rows[ok][self._dirty[rows[ok]]])
+        if dirty.size:
+            m = self.config.max_samples
+            n = np.minimum(self._count[dirty], m)
+            vals = np.where(np.arange(m)[None, :] < n[:, None], self._buf[dirty], np.inf)
+            vals.sort(axis=1)
+            k = np.arange(len(dirty))
+            mid = vals[k, n // 2]
+            even = n % 2 == 0
+            mid[even] = (vals[k[even], n[even] // 2 - 1] + mid[even]) / 2
+            self._median[dirty] = mid
+            self._dirty[dirty] = False
+        out = np.full(len(rows), np.nan)
+        out[ok] = self._median[rows[ok]]
+        return out
 
     def _cell(self, cell: tuple[int, int]) -> float | None:
-        """A cell's ground: the median of its scans' low quantiles (computed when asked)."""
-        if cell in self._dirty:
-            self._dirty.discard(cell)
-            self._height[cell] = statistics.median(self._samples[cell])
-        return self._height.get(cell)
+        """A cell's ground: the median of its scans' low quantiles (None: no data)."""
+        row = self._row.get(_key(*cell))
+        if row is None:
+            return None
+        if self._dirty[row]:
+            n = min(int(self._count[row]), self.config.max_samples)
+            self._median[row] = statistics.median(self._buf[row, :n].tolist())
+            self._dirty[row] = False
+        return float(self._median[row])
+
+    def _wide(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """``height`` at the corner (i + 1, j + 1) x cell of each cell (i, j), NaN for None: the
+        same arithmetic, with every cell of the searched squares looked up at once."""
+        c = self.config
+        east, north = (i + 1) * c.cell_m, (j + 1) * c.cell_m
+        ci, cj = np.floor(east / c.cell_m).astype(np.int64), np.floor(north / c.cell_m).astype(
+            np.int64)
+        s = c.search_cells
+        di, dj = (a.ravel() for a in np.meshgrid(np.arange(-s, s + 1), np.arange(-s, s + 1),
+                                                  indexing="ij"))  # i outer, j inner
+        ni, nj = ci[:, None] + di, cj[:, None] + dj
+        h = self._heights_of(self._rows(_keys(ni.ravel(), nj.ravel()), False)).reshape(ni.shape)
+        ring = np.maximum(np.abs(di), np.abs(dj))
+        out = np.full(len(i), np.nan)
+        for k in np.flatnonzero(~np.isnan(h).all(axis=1)):
+            known = ~np.isnan(h[k])
+            for radius in range(s + 1):
+                sel = np.flatnonzero(known & (ring <= radius))
+                if len(sel):
+                    e, n = float(east[k]), float(north[k])
+                    d = np.array([np.hypot((a + 0.5) * c.cell_m - e, (b + 0.5) * c.cell_m - n)
+                                  for a, b in zip(ni[k, sel].tolist(), nj[k, sel].tolist(),
+                                                  strict=True)])
+                    w = 1.0 / (d + 0.25 * c.cell_m)
+                    out[k] = float(np.sum(w * h[k, sel]) / np.sum(w))
+                    break
+        return out
 
     def height(self, east: float, north: float) -> float | None:
         """Ground height (m) at a point: the nearest cells with data, weighted by distance;
@@ -94,16 +214,20 @@ class GroundMap:
         v = np.asarray(north, float) / c.cell_m - 0.5
         i0, j0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         fu, fv = u - i0, v - j0
-        _, first, inverse = np.unique(_keys(i0, j0), return_index=True, return_inverse=True)
-        cells = list(zip(i0[first].tolist(), j0[first].tolist(), strict=True))
+        if len(u) == 0:
+            return np.full(0, np.nan)
+        dense = _dense_cells(i0, j0)
+        if dense is None:
+            _, first, inverse = np.unique(_keys(i0, j0), return_index=True, return_inverse=True)
+            ci, cj = i0[first], j0[first]
+        else:
+            ci, cj, inverse = dense
         total = np.zeros(len(u))
         weight = np.zeros(len(u))
         corners = ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
                    (0, 1, (1 - fu) * fv), (1, 1, fu * fv))  # fmt: skip
         for di, dj, w in corners:
-            values = np.array(
-                [h if (h := self._cell((i + di, j + dj))) is not None else np.nan for i, j in cells]
-            )[inverse]
+            values = self._heights_of(self._rows(_keys(ci + di, cj + dj), False))[inverse]
             known = ~np.isnan(values)
             total[known] += w[known] * values[known]
             weight[known] += w[known]
@@ -115,15 +239,5 @@ class GroundMap:
             _, first_m, inv_m = np.unique(
                 _keys(i0[missing], j0[missing]), return_index=True, return_inverse=True
             )
-            wide = np.array(
-                [
-                    np.nan
-                    if (h := self.height((i + 1) * c.cell_m, (j + 1) * c.cell_m)) is None
-                    else h
-                    for i, j in zip(
-                        i0[missing][first_m].tolist(), j0[missing][first_m].tolist(), strict=True
-                    )
-                ]
-            )
-            out[missing] = wide[inv_m]
+            out[missing] = self._wide(i0[missing][first_m], j0[missing][first_m])[inv_m]
         return out

@@ -26,8 +26,6 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 
@@ -83,6 +81,30 @@ def kasa_circle(xy: np.ndarray) -> tuple[float, float, float, float]:
     return float(cx + mx), float(cy + my), r, float(np.sqrt(np.mean(residual**2)))
 
 
+def connected_labels(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of n nodes linked by ``pairs`` (M, 2): (count, (n,) labels), the
+    labels numbered by each component's lowest node, as scipy's connected_components gives them
+    for the undirected graph. Vectorised union-find (hooks to the lower root, then pointer
+    jumping), without building a sparse matrix (whose checks cost more than the search here)."""
+    parent = np.arange(n)
+    if len(pairs):
+        i, j = pairs[:, 0], pairs[:, 1]
+        while True:
+            pi, pj = parent[i], parent[j]
+            differ = pi != pj
+            if not differ.any():
+                break
+            np.minimum.at(parent, np.maximum(pi[differ], pj[differ]),
+                          np.minimum(pi[differ], pj[differ]))
+            while True:
+                up = parent[parent]
+                if np.array_equal(up, parent):
+                    break
+                parent = up
+    roots, labels = np.unique(parent, return_inverse=True)
+    return len(roots), labels
+
+
 def find_stems(
     xyz: np.ndarray,
     sensor_xyz: np.ndarray,
@@ -94,15 +116,14 @@ def find_stems(
     ground height under each point (NaN where unknown). ``rejections`` counts by reason."""
     c = config
     h = xyz[:, 2] - ground_z
-    horizontal_range = np.hypot(*(xyz[:, :2] - sensor_xyz[:, :2]).T)
-    in_band = (h >= c.band_low_m) & (h <= c.band_high_m) & (horizontal_range <= c.max_range_m)
-    band = np.flatnonzero(in_band)
+    band = np.flatnonzero((h >= c.band_low_m) & (h <= c.band_high_m))
+    horizontal_range = np.hypot(*(xyz[band, :2] - sensor_xyz[band, :2]).T)
+    band = band[horizontal_range <= c.max_range_m]
     if len(band) < c.min_points:
         return []
     tree = cKDTree(xyz[band, :2])
     pairs = tree.query_pairs(c.link_m, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), (len(band), len(band)))
-    n_comp, labels = connected_components(graph, directed=False)
+    n_comp, labels = connected_labels(len(band), pairs)
     sizes = np.bincount(labels, minlength=n_comp)
     order = np.argsort(labels, kind="stable")
     starts = np.concatenate([[0], np.cumsum(sizes)])
@@ -161,7 +182,8 @@ def _check(
         return "radius_implausible"
     if rms > min(max(c.max_residual_ratio * r, c.noise_factor * c.noise_m), c.max_residual_m):
         return "not_an_arc"
-    low, high = z <= np.median(z), z > np.median(z)
+    z_med = np.median(z)
+    low, high = z <= z_med, z > z_med
     if low.any() and high.any():
         lean = np.hypot(*(xy[low].mean(axis=0) - xy[high].mean(axis=0)))
         if lean > c.max_lean_offset_m + c.lean_radius_ratio * r:

@@ -1,10 +1,14 @@
 """LiDAR packets into deskewed scans in the site frame, grouped into measurement windows.
 
 Rotations are cut at the configured azimuth, held until the pose track covers their last firing
-(GNSS epochs complete one epoch late), decoded in one batch, deskewed point by point and added
-to the ground map. A window of ``window_scans`` consecutive scans is the unit the stem finder and
-measurement work on: a VLP-16 puts only one or two rings on a stem's breast-height band per
-scan, and the vehicle's motion across a window moves them up and down the stem.
+(``PoseTrack.covers``: a fix at or after it, or, with an IMU, every fix up to it in and the newest
+propagated with the IMU attitude for at most ``extrapolate_s``, so a rotation need not wait for
+the next GNSS epoch), decoded in one batch, deskewed point by point (with an IMU, from the fixes
+up to the rotation's end only, ``PoseTrack.causal``: the same poses however the GNSS and LiDAR
+messages interleave, in a replay or live) and added to the ground map. A window of
+``window_scans`` consecutive scans is the unit the stem finder and measurement work on: a VLP-16
+puts only one or two rings on a stem's breast-height band per scan, and the vehicle's motion
+across a window moves them up and down the stem.
 """
 
 from __future__ import annotations
@@ -18,7 +22,8 @@ import numpy as np
 from drivers.messages import LidarPacket
 from drivers.velodyne import ScanAssembler, VelodyneDecoder
 from edge.perception.ground import GroundMap
-from edge.pose import PoseTrack, lidar_to_site
+from edge.pose import PoseTrack
+from edge.pose.deskew import deskew
 from edge.rig import LidarRig
 
 log = logging.getLogger(__name__)
@@ -108,13 +113,13 @@ class LidarIntake:
         while self._waiting:
             rotation = self._waiting[0]
             last = rotation[-1].sensor_ns
-            span = self.track.span_ns
-            covered = span is not None and span[1] >= last
+            covered = self.track.covers(last)  # the fixes, or the IMU-propagated last fix
             newest = self._waiting[-1][-1].sensor_ns
             if not covered and not final and newest - last < wait_ns:
                 break
             self._waiting.popleft()
-            scan = self._scan(rotation)
+            with self.track.causal(last):  # the fixes up to its end, whatever came since
+                scan = self._scan(rotation)
             if scan is None:
                 continue
             if scan.pose_sigma_m > self.config.merge_max_pose_sigma_m:
@@ -136,17 +141,27 @@ class LidarIntake:
         if not self.track.has_fix:
             self.counters["no_pose"] += 1
             return None
-        xyz, origin, valid = lidar_to_site(cloud.xyz, cloud.t_ns, self.track, self.rig)
-        if not valid.any():
+        t_all = cloud.t_ns
+        mid_all = (int(t_all.min()) + int(t_all.max())) // 2
+        # the pose at the scan's middle comes with the deskew's pose query where it can
+        xyz, origin, valid, at_mid = deskew(cloud.xyz, t_all, self.track, self.rig, mid_all)
+        n_valid = int(valid.sum())
+        if n_valid == 0:
             self.counters["no_pose"] += 1
             return None
         self.counters["scans"] += 1
-        self.counters["points"] += int(valid.sum())
-        xyz, origin = xyz[valid], origin[valid]
+        self.counters["points"] += n_valid
+        if n_valid < len(valid):
+            xyz, origin = xyz[valid], origin[valid]
+            t = t_all[valid]
+            t_first, t_last = int(t.min()), int(t.max())
+        else:
+            t_first, t_last = int(t_all.min()), int(t_all.max())
         self.ground.add_scan(xyz)
-        t = cloud.t_ns[valid]
-        t_first, t_last = int(t.min()), int(t.max())
-        cov = self.track.at(np.array([(t_first + t_last) // 2])).cov_en[0]
+        mid = (t_first + t_last) // 2
+        if at_mid is None or mid != mid_all:
+            at_mid = self.track.at(np.array([mid]))
+        cov = at_mid.cov_en[0]
         return Scan(xyz, origin, t_first, t_last, float(np.sqrt(np.trace(cov) / 2)))
 
     def _window(self) -> Window:

@@ -4,6 +4,7 @@ report.json and the effective config.toml. What ``edge replay`` and ``edge demo`
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -86,6 +87,7 @@ def run_replay(
     checkpoint_interval_s: float = 1.0,
     zenoh: str | Path | None = None,
     linger_s: float = 5.0,
+    measure_workers: int | None = None,
 ) -> ReplayOutcome:
     """Replay ``recording`` through the pipeline and write the outputs into ``out_dir``.
 
@@ -97,7 +99,10 @@ def run_replay(
     The tree map is checkpointed into DIR/treemap.sqlite every ``checkpoint_interval_s`` of data
     time; a run into a DIR that holds an interrupted run's checkpoint (same recording, rig and
     config) resumes from it unless ``fresh`` (see edge.pipeline.checkpoint). DIR/trees.mcap gets
-    the Foxglove scene of the map once per second of data and at the end."""
+    the Foxglove scene of the map once per second of data and at the end.
+
+    ``measure_workers``: worker processes for the breast-height measurement (None: one where
+    the machine has more than one CPU; 0: in-process); the map is the same either way."""
     recording, out = Path(recording), Path(out_dir)
     config = config or EdgeConfig()
     if unit is not None:
@@ -109,7 +114,10 @@ def run_replay(
         check_camera_channel(recording)
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "config.toml", config.to_toml())
-    pipeline = Pipeline(rig, config, site_origin=config.site.origin, detector=detector)
+    if measure_workers is None:
+        measure_workers = 1 if (os.cpu_count() or 1) > 1 else 0
+    pipeline = Pipeline(rig, config, site_origin=config.site.origin, detector=detector,
+                        measure_workers=measure_workers)
     mesh = None
     if zenoh is not None:  # joins the mesh (edge.mesh): publishes while it replays, then lingers
         from edge.mesh.replay import ReplayMesh
@@ -130,8 +138,11 @@ def run_replay(
         )
         start = time.perf_counter()
         fed = mesh.wrap(sink, pipeline) if mesh is not None else sink
-        stats = replay(recording, fed, config=config.replay, progress=progress)
-        sink.finish()
+        try:
+            stats = replay(recording, fed, config=config.replay, progress=progress)
+            sink.finish()
+        finally:
+            pipeline.close()
         wall_s = time.perf_counter() - start
         resumed = checkpoint.describe() | {"scene_updates": scene.updates}
     if pipeline.site is None:

@@ -12,11 +12,14 @@ interpolated, minus the lever arm rotated into the site frame.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from edge.pose.series import Series
 from edge.rig import GnssRig, Mount
 
 
@@ -33,59 +36,20 @@ class Poses:
     valid: np.ndarray  # (N,) bool: inside the GNSS track (or within max_gap of it)
 
 
-class _Series:
-    """Samples of one source in amortised-growth buffers: int64 stamps and float rows.
-
-    Appends are O(1); a sample older than the newest marks the series for one stable sort at
-    the next read (sources deliver in time order, so this is rare). ``window`` gives the index
-    range that brackets a set of query times, so a query costs O(log N + window), not O(N).
-    """
-
-    def __init__(self, width: int) -> None:
-        self._t = np.empty(256, np.int64)
-        self._v = np.empty((256, width), float)
-        self._n = 0
-        self._sorted = True
-
-    def __len__(self) -> int:
-        return self._n
-
-    def append(self, t_ns: int, row) -> None:
-        if self._n == len(self._t):
-            self._t = np.concatenate([self._t, np.empty_like(self._t)])
-            self._v = np.concatenate([self._v, np.empty_like(self._v)])
-        if self._n and t_ns < self._t[self._n - 1]:
-            self._sorted = False
-        self._t[self._n] = t_ns
-        self._v[self._n] = row
-        self._n += 1
-
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
-        """(t (N,) int64, values (N, width)) in time order; views, not copies."""
-        if not self._sorted:
-            order = np.argsort(self._t[: self._n], kind="stable")
-            self._t[: self._n] = self._t[: self._n][order]
-            self._v[: self._n] = self._v[: self._n][order]
-            self._sorted = True
-        return self._t[: self._n], self._v[: self._n]
-
-    def window(self, t_min: int, t_max: int, margin: int = 1) -> slice:
-        """The slice of samples spanning [t_min, t_max] plus ``margin`` samples either side."""
-        t, _ = self.arrays()
-        lo = int(np.searchsorted(t, t_min, side="left")) - margin
-        hi = int(np.searchsorted(t, t_max, side="right")) + margin
-        return slice(max(lo, 0), min(hi, self._n))
-
-
 class PoseTrack:
     """Accumulates pose samples and answers ``at(t_ns)``.
 
     ``heading_sigma_deg`` applies to GNSS headings; IMU yaw and course over ground carry
-    ``imu_yaw_sigma_deg`` and ``course_sigma_deg``. Samples are kept in growth buffers and a
-    query reads only the samples around its times, so the cost of ``at`` does not grow with the
-    length of the drive (the live daemon queries it for every rotation for hours).
+    ``imu_yaw_sigma_deg`` and ``course_sigma_deg``. With an IMU and GNSS headings the yaw is the
+    IMU's held to the headings within ``heading_smooth_s`` (their mean offset). Past the newest
+    fix (up to ``max_gap_s``) the pose is extrapolated (``at``); ``covers`` allows that for at
+    most ``extrapolate_s``. Samples are kept in growth buffers and a query reads only the samples
+    around its times, so the cost of ``at`` does not grow with the length of the drive (the live
+    daemon queries it for every rotation for hours, and trims it: ``trim_before``).
     """
 
+    #: how far past a time the IMU attitudes must reach for ``covers`` (ns)
+    ATTITUDE_MARGIN_NS = 2_000_000
     #: fixes either side of a query window used for the course over ground (held through stops)
     COURSE_MARGIN = 600
 
@@ -98,6 +62,9 @@ class PoseTrack:
         imu_yaw_sigma_deg: float = 1.0,
         course_sigma_deg: float = 3.0,
         min_course_speed_mps: float = 0.2,
+        extrapolate_s: float = 0.15,
+        extrapolate_accel_sigma_mps2: float = 1.0,
+        heading_smooth_s: float = 1.0,
     ) -> None:
         self._lever = np.zeros(3) if gnss is None else np.asarray(gnss.xyz, float)
         self._offset_ns = 0 if gnss is None else round(gnss.time_offset_s * 1e9)
@@ -107,9 +74,13 @@ class PoseTrack:
         self._imu_yaw_sigma = np.radians(imu_yaw_sigma_deg)
         self._course_sigma = np.radians(course_sigma_deg)
         self._min_speed = min_course_speed_mps
-        self._fixes = _Series(3 + 4 + 1)  # east, north, up; cov_en (row-major); sigma_up
-        self._headings = _Series(1)  # ENU yaw of the base x axis, rad
-        self._attitudes = _Series(4)  # IMU quaternion w, x, y, z (IMU -> ENU)
+        self._extrapolate_ns = int(extrapolate_s * 1e9)
+        self._accel_sigma = extrapolate_accel_sigma_mps2
+        self._heading_smooth_ns = int(heading_smooth_s * 1e9)
+        self._upto: int | None = None  # see causal()
+        self._fixes = Series(3 + 4 + 1)  # east, north, up; cov_en (row-major); sigma_up
+        self._headings = Series(1)  # ENU yaw of the base x axis, rad
+        self._attitudes = Series(4)  # IMU quaternion w, x, y, z (IMU -> ENU)
 
     # -- samples -----------------------------------------------------------------------------
     def add_fix(
@@ -138,6 +109,59 @@ class PoseTrack:
         t, _ = self._fixes.arrays()
         return int(t[0]), int(t[-1])
 
+    def covers(self, t_ns: int) -> bool:
+        """Whether the pose at ``t_ns`` is known well enough to use now: inside the fix track,
+        or (with an IMU for the attitude) at most ``extrapolate_s`` past the newest fix with
+        attitude samples up to ``t_ns``, where ``at`` propagates the last fix with the fixes'
+        velocity and the IMU's attitude and grows the covariance (see ``at``). It depends only
+        on the samples added so far, i.e. on message order: the same in a replay and live."""
+        if not len(self._fixes):
+            return False
+        t_fix, _ = self._fixes.arrays()
+        last = int(t_fix[-1])
+        if t_ns <= last:
+            return True
+        if t_ns - last > self._extrapolate_ns or not self._imu_attitude or len(t_fix) < 2:
+            return False
+        # every fix up to t_ns is in: the next one on the receiver's grid is after t_ns
+        if last + int(t_fix[-1] - t_fix[-2]) <= t_ns:
+            return False
+        t_att, _ = self._attitudes.arrays()
+        # an attitude after the rotation's last firing too (the packet stamped t_ns fires for
+        # 1.3 ms more), so every point's slerp has both of its samples
+        return int(t_att[-1]) >= t_ns + self.ATTITUDE_MARGIN_NS
+
+    @property
+    def _imu_attitude(self) -> bool:
+        return len(self._attitudes) > 0 and self.R_base_imu is not None
+
+    @contextmanager
+    def causal(self, t_ns: int) -> Iterator[None]:
+        """Within the block, ``at`` uses only the fixes and headings at or before ``t_ns``
+        (with IMU attitude; without, the block changes nothing): a rotation ending at ``t_ns``
+        is deskewed with the fixes up to its end and the IMU-propagated newest of them, whether
+        or not a later fix has arrived yet, so the poses it gets depend on the data, not on
+        how the GNSS and LiDAR messages interleave (live, that differs from the recording by
+        milliseconds). ``covers`` says when every fix up to ``t_ns`` is in."""
+        saved = self._upto
+        self._upto = t_ns if self._imu_attitude else None
+        try:
+            yield
+        finally:
+            self._upto = saved
+
+    def trim_before(self, t_ns: int) -> int:
+        """Forget the samples older than ``t_ns`` (int64 ns) that no query at or after it
+        reads (the live daemon calls this so that hours of driving keep a flat memory; a replay
+        keeps the whole track for the time-alignment report). Returns the samples dropped."""
+        course = not len(self._headings) and (
+            not len(self._attitudes) or self.R_base_imu is None
+        )
+        keep = self.COURSE_MARGIN + 1 if course else 2
+        w = self._heading_smooth_ns  # a query averages the headings (and attitudes) this far back
+        return (self._fixes.drop_before(t_ns, keep) + self._headings.drop_before(t_ns - w, keep)
+                + self._attitudes.drop_before(t_ns - w, 2))
+
     # -- the samples, in time order (read-only views) ----------------------------------------
     def fixes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Antenna fixes: t_ns (N,) int64 (offset applied), enu (N, 3) m, cov_en (N, 2, 2) m^2,
@@ -162,12 +186,14 @@ class PoseTrack:
             raise ValueError("no GNSS fix yet")
         t_lo, t_hi = int(t.min()), int(t.max())
         all_t, _ = self._fixes.arrays()
-        first, last = all_t[0], all_t[-1]
+        n_fix = self._fixes.count_upto(self._upto) or len(all_t)
+        first, last = all_t[0], all_t[n_fix - 1]
         has_course = not len(self._headings) and (
             not len(self._attitudes) or self.R_base_imu is None
         )
         margin = self.COURSE_MARGIN if has_course else 1
-        ft, enu, cov_all, su_all = (a[self._fixes.window(t_lo, t_hi, margin)] for a in self.fixes())
+        ft, enu, cov_all, su_all = (a[self._fixes.window(t_lo, t_hi, margin, n_fix)]
+                                    for a in self.fixes())
         rel = (t - ft[0]).astype(float)
         frel = (ft - ft[0]).astype(float)
         antenna = np.stack([np.interp(rel, frel, enu[:, k]) for k in range(3)], axis=1)
@@ -180,8 +206,56 @@ class PoseTrack:
             gap = ft[idx] - ft[prev]
             valid &= gap <= 2 * self._max_gap_ns
         R, yaw_sigma = self._attitude(t, rel, frel, enu)
+        ahead = t > last
+        if ahead.any():
+            antenna, cov, sigma_up = self._extrapolate(
+                t, ahead, n_fix, antenna, cov, sigma_up, R[ahead]
+            )
         p_base = antenna - R @ self._lever
         return Poses(t, R, p_base, cov, sigma_up, yaw_sigma, valid)
+
+    #: fixes (at most, within the last second) whose least-squares slope is the velocity that
+    #: propagates the newest fix
+    VELOCITY_FIXES = 5
+
+    def _extrapolate(
+        self, t: np.ndarray, ahead: np.ndarray, n_fix: int, antenna: np.ndarray,
+        cov: np.ndarray, sigma_up: np.ndarray, R_ahead: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Antenna positions past the newest fix: the newest fix moved on at the velocity of
+        the last few fixes (least squares, m/s). With IMU attitude that is the base's velocity
+        (the fixes less the lever arm rotated by the attitude at each, so the antenna's sway
+        as the vehicle rocks is the IMU's, not extrapolated), and the lever arm is put back
+        with the attitude ``R_ahead`` at each query. The covariance grows by the velocity's
+        variance (from the fixes' own sigmas) times dt^2 plus an unmodelled acceleration
+        (``extrapolate_accel_sigma_mps2``) times dt^2 / 2, squared."""
+        ft, enu, cov_f, su_f = (a[max(n_fix - self.VELOCITY_FIXES, 0) : n_fix]
+                                for a in self.fixes())
+        last = int(ft[-1])
+        recent = ft >= last - 1_000_000_000
+        ft, enu, cov_f, su_f = ft[recent], enu[recent], cov_f[recent], su_f[recent]
+        imu = self._imu_attitude
+        if imu:
+            R_f, _ = self._attitude(ft, np.zeros(len(ft)), np.zeros(len(ft)), enu)
+            enu = enu - R_f @ self._lever  # the base at each fix
+        dt = (t[ahead] - last).astype(float) / 1e9
+        antenna, cov, sigma_up = antenna.copy(), cov.copy(), sigma_up.astype(float).copy()
+        if len(ft) >= 2:
+            s = (ft - ft.mean()).astype(float) / 1e9
+            sxx = float(s @ s)
+            v = (s @ (enu - enu.mean(axis=0))) / sxx  # (3,) m/s
+            var_v_en = float(np.trace(cov_f[-1])) / 2 / sxx
+            var_v_up = float(su_f[-1]) ** 2 / sxx
+        else:  # one fix: held, with an unknown velocity of about a walking pace
+            v = np.zeros(3)
+            var_v_en = var_v_up = 1.0
+        antenna[ahead] = enu[-1] + dt[:, None] * v
+        if imu:
+            antenna[ahead] += R_ahead @ self._lever
+        accel = (0.5 * self._accel_sigma * dt**2) ** 2
+        cov[ahead] = cov_f[-1] + ((var_v_en * dt**2 + accel)[:, None, None] * np.eye(2))
+        sigma_up[ahead] = np.sqrt(su_f[-1] ** 2 + var_v_up * dt**2 + accel)
+        return antenna, cov, sigma_up
 
     def _attitude(
         self, t: np.ndarray, rel: np.ndarray, frel: np.ndarray, enu: np.ndarray
@@ -189,14 +263,7 @@ class PoseTrack:
         n = len(t)
         t_lo, t_hi = int(t.min()), int(t.max())
         if len(self._attitudes) and self.R_base_imu is not None:
-            at, q = (a[self._attitudes.window(t_lo, t_hi)] for a in self._attitudes.arrays())
-            rots = Rotation.from_quat(q[:, [1, 2, 3, 0]])  # scipy wants x, y, z, w
-            if len(at) > 1:
-                tc = np.clip(t, at[0], at[-1])
-                r_site_imu = Slerp((at - at[0]).astype(float), rots)((tc - at[0]).astype(float))
-            else:
-                r_site_imu = Rotation.concatenate([rots[0]] * n)
-            r_site_base = r_site_imu * Rotation.from_matrix(self.R_base_imu.T)
+            r_site_base = self._imu_base(t)
             roll_pitch = r_site_base
             yaw = r_site_base.as_euler("ZYX")[:, 0]
             yaw_sigma = np.full(n, self._imu_yaw_sigma)
@@ -204,7 +271,10 @@ class PoseTrack:
             roll_pitch = None
             yaw = np.zeros(n)
             yaw_sigma = np.full(n, np.pi)
-        if len(self._headings):
+        if len(self._headings) and roll_pitch is not None:
+            yaw = yaw + self._heading_offset(t)
+            yaw_sigma = np.full(n, self._heading_sigma)
+        elif len(self._headings):
             ht, hy = (a[self._headings.window(t_lo, t_hi)] for a in self.headings())
             yaw = np.interp((t - ht[0]).astype(float), (ht - ht[0]).astype(float), np.unwrap(hy))
             yaw_sigma = np.full(n, self._heading_sigma)
@@ -216,6 +286,39 @@ class PoseTrack:
         _, pitch, roll = roll_pitch.as_euler("ZYX").T
         R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
         return R.reshape(n, 3, 3), yaw_sigma
+
+    def _heading_offset(self, t: np.ndarray) -> np.ndarray:
+        """GNSS heading minus IMU yaw (rad), averaged over the headings within
+        ``heading_smooth_s`` of each of ``t`` (the nearest earlier one where none is): the
+        yaw is the IMU's, whose short-term changes are precise, held to the GNSS heading, whose
+        epoch-to-epoch white noise the average removes. Past the newest heading the same
+        average carries the yaw on with the IMU, so an extrapolated pose joins the
+        interpolated ones without a step."""
+        w = self._heading_smooth_ns
+        end = self._headings.count_upto(self._upto) or None
+        ht, hy = (a[self._headings.window(int(t.min()) - w, int(t.max()) + w, 1, end)]
+                  for a in self.headings())
+        d = hy - self._imu_base(ht).as_euler("ZYX")[:, 0]
+        d = d[0] + np.angle(np.exp(1j * (d - d[0])))  # no wrap between samples
+        csum = np.concatenate([[0.0], np.cumsum(d)])
+        lo = np.searchsorted(ht, t - w, side="left")
+        hi = np.searchsorted(ht, t + w, side="right")
+        empty = hi <= lo
+        lo = np.where(empty, np.clip(lo - 1, 0, len(ht) - 1), lo)
+        hi = np.where(empty, lo + 1, hi)
+        return (csum[hi] - csum[lo]) / (hi - lo)
+
+    def _imu_base(self, t: np.ndarray) -> Rotation:
+        """R_site_base from the IMU orientations at ``t`` (slerp; held past either end)."""
+        t_lo, t_hi = int(t.min()), int(t.max())
+        at, q = (a[self._attitudes.window(t_lo, t_hi)] for a in self._attitudes.arrays())
+        rots = Rotation.from_quat(q[:, [1, 2, 3, 0]])  # scipy wants x, y, z, w
+        if len(at) > 1:
+            tc = np.clip(t, at[0], at[-1])
+            r_site_imu = Slerp((at - at[0]).astype(float), rots)((tc - at[0]).astype(float))
+        else:
+            r_site_imu = Rotation.concatenate([rots[0]] * len(t))
+        return r_site_imu * Rotation.from_matrix(self.R_base_imu.T)
 
     def _course(self, rel: np.ndarray, frel: np.ndarray, enu: np.ndarray) -> np.ndarray:
         """Yaw from the direction of travel, held through stops (speed below the minimum)."""

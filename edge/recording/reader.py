@@ -12,12 +12,14 @@ from __future__ import annotations
 import io
 import logging
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
 from mcap.data_stream import ReadDataStream
+from mcap.exceptions import UnsupportedCompressionError
 from mcap.opcode import Opcode
 from mcap.records import (
     Attachment,
@@ -28,7 +30,7 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.stream_reader import breakup_chunk
+from mcap.stream_reader import CRCValidationError, lz4, zstandard
 
 from edge.errors import RecordingError
 
@@ -160,7 +162,7 @@ class RecordingReader:
     def _parse(self, opcode: int, body: bytes) -> list[object]:
         stream = ReadDataStream(io.BytesIO(body))
         if opcode == Opcode.CHUNK:
-            return list(breakup_chunk(Chunk.read(stream), validate_crc=True))
+            return _chunk_records(Chunk.read(stream))
         if opcode == Opcode.MESSAGE:
             return [Message.read(stream, len(body))]
         reader = _TOP_LEVEL.get(opcode)
@@ -186,6 +188,55 @@ class RecordingReader:
         damage = Damage(offset, length, reason, last_log)
         self.damage.append(damage)
         log.warning(damage.describe(self.path))
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _chunk_data(chunk: Chunk) -> bytes:
+    """A chunk's records, decompressed and CRC-checked (mcap's get_chunk_data_stream)."""
+    if chunk.compression == "zstd":
+        if zstandard is None:
+            raise UnsupportedCompressionError("zstandard")
+        data = zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        if lz4 is None:
+            raise UnsupportedCompressionError("lz4")
+        data = lz4.decompress(chunk.data)
+    else:
+        data = bytes(chunk.data)
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise CRCValidationError(expected=chunk.uncompressed_crc, actual=crc, record=chunk)
+    return data
+
+
+def _chunk_records(chunk: Chunk) -> list[object]:
+    """The channel, schema and message records of a chunk, in order (mcap's breakup_chunk with
+    CRC validation, messages read with one struct call each). A record running past the
+    chunk's end raises (the chunk is then lost, as with mcap's reader)."""
+    data = _chunk_data(chunk)
+    out: list[object] = []
+    off, end = 0, len(data)
+    head, msg_head = _RECORD_HEAD, _MESSAGE_HEAD
+    while off < end:
+        opcode, length = head.unpack_from(data, off)
+        start = off + head.size
+        off = start + length
+        if off > end:
+            raise RecordingError(f"a chunk record of {length} bytes runs past the chunk's end")
+        if opcode == Opcode.MESSAGE:
+            if length < msg_head.size:
+                raise RecordingError(f"a message record of {length} bytes")
+            channel_id, sequence, log_time, publish_time = msg_head.unpack_from(data, start)
+            out.append(Message(channel_id=channel_id, log_time=log_time,
+                               data=data[start + msg_head.size : off],
+                               publish_time=publish_time, sequence=sequence))
+        elif opcode in (Opcode.CHANNEL, Opcode.SCHEMA):
+            stream = ReadDataStream(io.BytesIO(data[start:off]))
+            out.append(Channel.read(stream) if opcode == Opcode.CHANNEL else Schema.read(stream))
+    return out
 
 
 _TOP_LEVEL = {

@@ -23,7 +23,7 @@ from mcap_ros2.decoder import DecoderFactory
 from drivers.messages import RawMessage, RawSink
 from edge.config import ReplayConfig
 from edge.errors import RecordingError
-from edge.recording import layout
+from edge.recording import fastcdr, layout
 from edge.recording import schemas as s
 from edge.recording.reader import Damage, RecordingContents, RecordingReader
 
@@ -66,7 +66,15 @@ class _TopicRouter:
         self._map = dict(topic_map)
         self._stats = stats
         self._decoders: dict[int, Callable[[bytes], Any] | None] = {}
+        self._fast: dict[int, fastcdr.FastDecoder | None] = {}
         self._factory = DecoderFactory()
+
+    def fast(self, channel: Channel, schema: Schema) -> fastcdr.FastDecoder | None:
+        """The direct decoder of a channel with one of edge's own schemas (else None)."""
+        if channel.id not in self._fast:
+            self._fast[channel.id] = fastcdr.decoder_for(
+                schema.name, schema.encoding, schema.data, channel.message_encoding)
+        return self._fast[channel.id]
 
     def decoder(self, channel: Channel, schema: Schema | None) -> Callable[[bytes], Any] | None:
         if channel.id in self._decoders:
@@ -127,8 +135,12 @@ def iter_raw(
             decode = router.decoder(channel, schema)
             if decode is None or schema is None:
                 continue
+            fast = router.fast(channel, schema)
             try:
-                raws = layout.from_ros(schema.name, decode(message.data), message.log_time, camera)
+                raws = None if fast is None else fast(message.data, message.log_time)
+                if raws is None:
+                    raws = layout.from_ros(schema.name, decode(message.data), message.log_time,
+                                           camera)
             except Exception as exc:  # a corrupt message costs that message
                 stats.undecodable[channel.topic] += 1
                 log.debug("undecodable message on %s: %s", channel.topic, exc)
