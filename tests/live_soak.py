@@ -82,6 +82,7 @@ period_s = {args.sample_s / 2}
                 continue
             lat = s["pipeline"].get("latency_ms", {}).get("sensor_to_map", {})
             series.append({"t_s": round(time.monotonic() - t0, 1), "rss_mib": s["rss_kib"] / 1024,
+                           "children_rss_mib": s.get("children_rss_kib", 0) / 1024,
                            "peak_rss_mib": s["peak_rss_kib"] / 1024, "cpu_pct": s["cpu_percent"],
                            "tracks": s["pipeline"].get("tracks"), "p50_ms": lat.get("p50"),
                            "p99_ms": lat.get("p99"), "queue": s["queue_depth"]["pipeline"]})

@@ -12,6 +12,7 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from drivers.messages import CameraFrame, LidarPacket, NmeaSentence, XbusMessage
@@ -424,3 +425,98 @@ def test_oak_without_a_device_goes_on_lidar_only(tmp_path, caplog):
             assert any("continuing LiDAR-only" in r.getMessage() for r in caplog.records)
     finally:
         daemon._stop_sources()
+
+
+def _pose_messages(seconds: float) -> list:
+    """GNSS GGA fixes at 10 Hz and Xsens orientations at 100 Hz for ``seconds``, in time order,
+    as the drivers make them (NMEA time of day, Xbus UtcTime)."""
+    from drivers.xsens import encode_quaternion
+
+    nmea = NmeaMessageFactory()
+    out = []
+    for k in range(int(seconds * 100)):
+        t = T0 + k * 10_000_000
+        items = [encode_packet_counter(k % 65536), encode_utc_time(t),
+                 encode_quaternion((1.0, 0.0, 0.0, 0.0))]
+        out.append(xbus_message(mtdata2_frame(items), t + 1_000_000))
+        if k % 10 == 0:
+            sod = (t // 10_000_000) % 8_640_000  # centiseconds of the UTC day
+            hh, mm, ss, cs = sod // 360_000, sod // 6000 % 60, sod // 100 % 60, sod % 100
+            north = 6150.0 + k * 1e-6
+            body = (f"GPGGA,{hh:02d}{mm:02d}{ss:02d}.{cs:02d},{north:.6f},N,02417.0,E,4,12,0.8,"
+                    "180.0,M,18.0,M,1.0,0000")
+            out.append(nmea(format_sentence(body)[:-2], t + 30_000_000))
+    return out
+
+
+def test_live_pose_history_is_trimmed_so_memory_stays_flat(tmp_path):
+    """The daemon's pipeline forgets pose samples older than ``pose_keep_s`` before the newest
+    fix (a replay keeps them all): after 20 s of GNSS and IMU, about 5 s of each remain and the
+    newest pose is still answered."""
+    import time
+
+    from edge.daemon.daemon import Daemon
+    from edge.sim.rigdefaults import DEFAULT_RIG_TOML
+
+    rig = tmp_path / "rig.toml"
+    rig.write_text(DEFAULT_RIG_TOML)
+    out = tmp_path / "out"
+    cfg = parse_config(
+        f'[daemon]\nrig = "{rig}"\noutput_dir = "{out}"\npose_keep_s = 5.0\n'
+        "measure_workers = 0\n[daemon.lidar]\nenabled = false\n"
+        "[daemon.recording]\nenabled = false\n",
+        "edge.toml",
+    )
+    daemon = Daemon(cfg, source="edge.toml")
+    rc: list[int] = []
+    thread = threading.Thread(target=lambda: rc.append(daemon.run(install_signals=False)))
+    thread.start()
+    deadline = time.monotonic() + 30.0
+    while not hasattr(daemon, "worker") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    messages = _pose_messages(20.0)
+    for m in messages:
+        daemon.queue.push(m)
+    while sum(daemon.worker.processed.values()) < len(messages) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.5)  # the worker trims once a second
+    daemon.request_stop()
+    thread.join(30.0)
+    assert not thread.is_alive() and rc == [0]
+    track = daemon.worker.pipeline.track
+    t_fix = track.fixes()[0]
+    t_att = track.attitudes()[0]
+    assert len(t_fix) > 0 and len(t_att) > 0
+    newest = T0 + 19_990_000_000
+    assert t_att[-1] == newest and t_fix[-1] == T0 + 19_900_000_000
+    # 5 s kept (plus the samples that bracket the cut, and the second of IMU attitudes that
+    # the heading average reads), not 20 s
+    assert 4.9e9 <= t_fix[-1] - t_fix[0] <= 5.3e9
+    assert 500 <= len(t_att) <= 650
+    assert track.at(np.array([newest - 4_000_000_000, newest])).valid.all()
+    status = json.loads((out / "daemon.json").read_text())
+    assert status["pipeline"]["pose_samples_trimmed"] > 1500
+
+
+def test_memory_counts_the_child_processes():
+    """The status's memory includes the measurement worker's: a child process holding 64 MiB
+    shows in ``children_rss_kib``."""
+    import subprocess
+    import time
+
+    from edge.daemon.procstats import child_pids, memory_kib
+
+    code = "import sys; b = bytearray(64 << 20); print('ok', flush=True); sys.stdin.read()"
+    child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ok"
+        time.sleep(0.05)
+        assert child.pid in child_pids()
+        mem = memory_kib()
+        assert mem["children_rss_kib"] >= 64 << 10
+        assert mem["rss_kib"] > 0 and mem["peak_rss_kib"] >= mem["rss_kib"]
+    finally:
+        child.stdin.close()
+        child.wait(10)
+    assert child.pid not in child_pids()

@@ -141,12 +141,17 @@ class DaemonConfig:
     ``resume``: load the tree store and site origin left by an earlier run of the same box;
     ``shutdown_drain_s``: at SIGTERM the pipeline processes what is queued for at most this long
     (what is left is counted and logged, and is in the recording), then the map and the outputs
-    are written: keep it well below the unit's ``TimeoutStopSec``."""
+    are written: keep it well below the unit's ``TimeoutStopSec``; ``measure_workers``: worker
+    processes for the breast-height measurement (0: in the pipeline thread; 1 puts it on a
+    second core, the map is the same); ``pose_keep_s``: pose samples older than this before the
+    newest measurement window are forgotten, so memory stays flat on a long drive."""
 
     rig: str = ""
     output_dir: str = "/var/lib/edge"
     resume: bool = True
     shutdown_drain_s: float = 45.0
+    measure_workers: int = 1
+    pose_keep_s: float = 30.0
     lidar: LidarSourceConfig = field(default_factory=LidarSourceConfig)
     gnss: SerialPortConfig = field(default_factory=SerialPortConfig)
     imu: SerialPortConfig = field(default_factory=lambda: SerialPortConfig(baud=921600))
@@ -169,6 +174,11 @@ def check_daemon_config(cfg: DaemonConfig, source: str) -> None:
             f"{source}: 'daemon.camera.recording' must name an MCAP file when "
             "daemon.camera.source = \"recording\""
         )
+    if cfg.measure_workers < 0:
+        raise ConfigError(f"{source}: 'daemon.measure_workers' must be >= 0")
+    if cfg.pose_keep_s < 5.0:
+        raise ConfigError(f"{source}: 'daemon.pose_keep_s' must be >= 5 (windows and camera "
+                          "frames query the pose seconds back)")
     if cfg.status.period_s <= 0 or cfg.status.outputs_period_s <= 0:
         raise ConfigError(f"{source}: 'daemon.status' periods must be > 0")
     if cfg.recording.max_file_bytes < 1 << 16:

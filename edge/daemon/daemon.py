@@ -38,16 +38,16 @@ from drivers.messages import (
     RawMessage,
 )
 from edge import __version__
-from edge.daemon.camera import RecordedCamera
 from edge.daemon.config import DaemonConfig, check_daemon_config
 from edge.daemon.logs import logfmt
 from edge.daemon.procstats import CpuMeter, memory_kib, thread_cpu_s
 from edge.daemon.queues import KindQueue
 from edge.daemon.recording import RotatingRecorder
+from edge.daemon.sources import DaemonError, start_sources
 from edge.daemon.status import MeshStatus, NullStatus, StatusPublisher, ZenohStatus
 from edge.daemon.systemd import Notifier, watchdog_interval_s
 from edge.daemon.worker import PipelineWorker, WorkerError
-from edge.errors import ConfigError, EdgeError
+from edge.errors import ConfigError
 from edge.outputs.inventory import write_text_atomic
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.pipeline import Pipeline
@@ -56,10 +56,6 @@ from edge.rig import Rig, load_rig
 log = logging.getLogger("edge.daemon")
 
 _KINDS = ("lidar", "nmea", "xbus", "camera")
-
-
-class DaemonError(EdgeError):
-    """The daemon cannot start (a source cannot be opened, the output folder is not writable)."""
 
 
 class Intake:
@@ -123,67 +119,7 @@ class Daemon:
         )
 
     def _start_sources(self, intake: Intake) -> None:
-        dc = self.dc
-        if dc.lidar.enabled:
-            from drivers.velodyne.udp import UdpSourceError, VelodyneUdpSource
-
-            src = VelodyneUdpSource(
-                intake,
-                host=dc.lidar.host,
-                data_port=dc.lidar.data_port,
-                position_port=dc.lidar.position_port,
-                rcvbuf_bytes=dc.lidar.rcvbuf_bytes,
-                model=self.rig.lidar.model,
-            )
-            try:
-                src.start()
-            except UdpSourceError as exc:
-                raise DaemonError(f"{self.source}: daemon.lidar: {exc}") from exc
-            self.sources.append(src)
-        if dc.gnss.port:
-            from drivers.nmea import NmeaFramer, NmeaMessageFactory
-            from drivers.serial_source import SerialSource
-
-            self.sources.append(SerialSource(
-                dc.gnss.port, dc.gnss.baud, NmeaFramer(), NmeaMessageFactory(), intake
-            ))
-            self.sources[-1].start()
-        if dc.imu.port:
-            from drivers.serial_source import SerialSource
-            from drivers.xsens import XbusFramer, xbus_message
-
-            self.sources.append(
-                SerialSource(dc.imu.port, dc.imu.baud, XbusFramer(), xbus_message, intake)
-            )
-            self.sources[-1].start()
-        cam = dc.camera
-        if cam.source == "oak":
-            from drivers.oak import open_oak_or_none
-
-            oak = open_oak_or_none(
-                intake,
-                width=cam.width,
-                height=cam.height,
-                fps=cam.fps,
-                jpeg_quality=cam.jpeg_quality,
-                device_id=cam.device_id or None,
-                fallback_calibration=(
-                    self.rig.camera.calibration() if self.rig.camera is not None else None
-                ),
-            )
-            if oak is not None:
-                self.sources.append(oak)
-        elif cam.source == "recording":
-            delay = None if cam.recording_delay_s is None else int(cam.recording_delay_s * 1e9)
-            rec_cam = RecordedCamera(cam.recording, intake, delay_ns=delay)
-            try:
-                rec_cam.start()
-            except FileNotFoundError as exc:
-                raise ConfigError(f"{self.source}: daemon.camera.recording: {exc}") from exc
-            self.sources.append(rec_cam)
-        for src in self.sources:
-            if hasattr(src, "wait_connected") and not src.wait_connected(1.0):
-                log.warning("serial %s not open yet; it is retried in the background", src.port)
+        start_sources(self.dc, self.rig, intake, self.source, self.sources)
 
     def _stop_sources(self) -> None:
         for src in reversed(self.sources):
@@ -205,7 +141,8 @@ class Daemon:
         dc = self.dc
         unit = self.config.fusion.unit_id
         site_name = self.config.site.name
-        pipeline = Pipeline(self.rig, self.config, site_origin=self.config.site.origin)
+        pipeline = Pipeline(self.rig, self.config, site_origin=self.config.site.origin,
+                            measure_workers=dc.measure_workers)
         self.worker = PipelineWorker(
             pipeline,
             self.queue,
@@ -213,6 +150,7 @@ class Daemon:
             store_path=self.out_dir / "trees.sqlite",
             resume=dc.resume,
             outputs_period_s=dc.status.outputs_period_s,
+            pose_keep_s=dc.pose_keep_s,
         )
         try:
             self.worker.start()
@@ -391,6 +329,7 @@ class Daemon:
             "lat_p99_ms": lat.get("p99"),
             "cpu_pct": s["cpu_percent"],
             "rss_mib": round(s.get("rss_kib", 0) / 1024, 1),
+            "children_rss_mib": round(s.get("children_rss_kib", 0) / 1024, 1),
             "recording": rec.get("file") or ("off" if self.recorder is None else "stopped"),
         }))
         self.status_pub.publish(s)

@@ -6,18 +6,44 @@ import os
 import time
 
 
-def memory_kib() -> dict[str, int]:
-    """``rss_kib`` (VmRSS) and ``peak_rss_kib`` (VmHWM) of this process; empty off Linux."""
+def _status_kib(pid: str) -> dict[str, int]:
     out: dict[str, int] = {}
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                out["rss_kib"] = int(line.split()[1])
+            elif line.startswith("VmHWM:"):
+                out["peak_rss_kib"] = int(line.split()[1])
+    return out
+
+
+def child_pids() -> list[int]:
+    """This process's children (e.g. the measurement worker), from /proc; empty off Linux."""
+    pids: set[int] = set()
     try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    out["rss_kib"] = int(line.split()[1])
-                elif line.startswith("VmHWM:"):
-                    out["peak_rss_kib"] = int(line.split()[1])
+        for tid in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{tid}/children") as f:
+                pids.update(int(p) for p in f.read().split())
+    except (OSError, ValueError):
+        pass
+    return sorted(pids)
+
+
+def memory_kib() -> dict[str, int]:
+    """``rss_kib`` (VmRSS) and ``peak_rss_kib`` (VmHWM) of this process, and
+    ``children_rss_kib``, the RSS of its child processes now (the measurement worker);
+    empty off Linux."""
+    try:
+        out = _status_kib("self")
     except (OSError, ValueError, IndexError):
         return {}
+    total = 0
+    for pid in child_pids():
+        try:
+            total += _status_kib(str(pid)).get("rss_kib", 0)
+        except (OSError, ValueError, IndexError):
+            continue  # ended meanwhile
+    out["children_rss_kib"] = total
     return out
 
 

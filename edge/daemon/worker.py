@@ -53,6 +53,13 @@ def _percentiles(values: deque[float]) -> dict[str, float | int | None]:
             "max": round(float(a.max()), 2)}
 
 
+class _NoGyroLog:
+    """What the daemon's pipeline has instead of a GyroLog (see PipelineWorker)."""
+
+    def push(self, _msg: RawMessage) -> None:
+        return None
+
+
 class PipelineWorker:
     """The ``pipeline`` thread: queue -> Pipeline; the tree store; the periodic outputs."""
 
@@ -65,7 +72,10 @@ class PipelineWorker:
         store_path: Path,
         resume: bool,
         outputs_period_s: float,
+        pose_keep_s: float = 30.0,
     ) -> None:
+        """``pose_keep_s``: pose samples older than this before the newest measurement window
+        are forgotten (no later query reads them), so the memory stays flat on a long drive."""
         self.pipeline = pipeline
         self.queue = queue
         self.out_dir = out_dir
@@ -83,7 +93,6 @@ class PipelineWorker:
         self.finished = threading.Event()
         self._thread: threading.Thread | None = None
         self._store: TreeStore | None = None
-        self._last_window_t_ns: int | None = None
         self.mesh: Any = None  # edge.mesh.MeshNode when the unit is in a mesh
         # report.json's sums, fed as observations arrive; the pipeline's own list is emptied
         # after each push so a daemon that runs for days keeps a flat memory
@@ -94,21 +103,12 @@ class PipelineWorker:
         self._trees_at = -1e9
         self.not_processed = 0
         self.latency_summary_ms: deque[float] = deque(maxlen=_LATENCY_KEEP)
-        self._watch_windows()
-
-    def _watch_windows(self) -> None:
-        """Note the newest point time of each window the LiDAR intake emits (for the
-        sensor-to-map latency), by wrapping the intake's ``push`` of this one pipeline."""
-        intake = self.pipeline.lidar
-        push = intake.push
-
-        def watched(packet):
-            windows = push(packet)
-            if windows:
-                self._last_window_t_ns = windows[-1].t_last_ns
-            return windows
-
-        intake.push = watched  # type: ignore[method-assign]
+        self.pose_keep_ns = int(pose_keep_s * 1e9)
+        self._completed_by: deque[int] = deque()  # host_ns, per window assembled, not fused
+        self.pose_trimmed = 0
+        # a live run writes no time-alignment report (report.json's time_alignment is the
+        # replay's), so the daemon keeps no gyro history: it would grow by ~2 MiB a minute
+        pipeline.gyro = _NoGyroLog()  # type: ignore[assignment]
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="pipeline", daemon=True)
@@ -177,7 +177,10 @@ class PipelineWorker:
                 if self.drain_deadline is not None and now > self.drain_deadline:
                     self._abandon_backlog()
                     break
+                elif hasattr(p, "poll"):  # measurement results from the worker process
+                    self._fold(p.poll, None)
                 if now >= next_snapshot:
+                    self._trim_pose()
                     self.snapshot = self._snapshot()
                     next_snapshot = now + 1.0
                 if now >= next_outputs:
@@ -210,31 +213,62 @@ class PipelineWorker:
                     "in the recording, if it was on)", self.not_processed)
 
     def _push(self, msg: RawMessage) -> None:
+        if self._fold(self.pipeline.push, msg):
+            self.processed[type(msg).__name__] += 1
+
+    def _fold(self, step: Any, msg: RawMessage | None) -> bool:
+        """Run ``step(msg)`` (a push, or with ``msg`` None a poll) and take the observations
+        it fused into the map: report sums, latency, the summary to the mesh. False if it
+        failed (counted and logged; the daemon goes on)."""
         p = self.pipeline
         before = len(p.observations)
-        self._last_window_t_ns = None
+        windows = p.windows
+        assembled = p.lidar.counters["windows"]
         try:
-            p.push(msg)
+            if msg is None:
+                step()
+            else:
+                step(msg)
         except Exception:
             self.errors += 1
             if self.errors <= 10 or self.errors % 1000 == 0:
-                log.exception("pipeline: a %s message failed (%d so far); going on",
-                              type(msg).__name__, self.errors)
-            return
-        self.processed[type(msg).__name__] += 1
+                log.exception("pipeline: a %s failed (%d so far); going on",
+                              type(msg).__name__ if msg is not None else "poll", self.errors)
+            return False
+        if msg is not None:  # the receive stamp of the message that completed each window
+            self._completed_by.extend([msg.host_ns] * (p.lidar.counters["windows"] - assembled))
+        trigger_ns = None
+        for _ in range(min(p.windows - windows, len(self._completed_by))):
+            trigger_ns = self._completed_by.popleft()
         if len(p.observations) > before:
             self.report.add_observations(p.observations)
             self.observations += len(p.observations)
             p.observations.clear()
             done = time.time_ns()
-            self.latency_trigger_ms.append((done - msg.host_ns) / 1e6)
-            window_t = self._last_window_t_ns
+            if trigger_ns is not None:
+                self.latency_trigger_ms.append((done - trigger_ns) / 1e6)
+            # the newest LiDAR point of the newest window just fused into the map
+            window_t = p.window_t_ns if p.windows > windows else None
             if window_t is not None:
                 self.latency_sensor_ms.append((done - window_t) / 1e6)
             if self.mesh is not None:
                 self._publish_summary(full=False)
                 if window_t is not None:
                     self.latency_summary_ms.append((time.time_ns() - window_t) / 1e6)
+        return True
+
+    def _trim_pose(self) -> None:
+        """Forget pose samples more than ``pose_keep_ns`` before the newest fix, or before the
+        newest fused window if that is older (a LiDAR clock behind the GNSS): the rotations
+        still waiting and the camera frames they take are newer than that."""
+        track = self.pipeline.track
+        span = track.span_ns
+        if span is None:
+            return
+        t = span[1]
+        if self.pipeline.window_t_ns is not None:
+            t = min(t, self.pipeline.window_t_ns)
+        self.pose_trimmed += track.trim_before(t - self.pose_keep_ns)
 
     def _publish_summary(self, *, full: bool) -> None:
         """The changed trees out to the mesh now (a map update happens at the window rate, a
@@ -269,6 +303,7 @@ class PipelineWorker:
             "observations": self.observations,
             "windows": int(p.lidar.counters.get("windows", 0)),
             "no_pose_scans": int(p.lidar.counters.get("no_pose", 0)),
+            "pose_samples_trimmed": self.pose_trimmed,
             "site": p.site is not None,
             "latency_ms": {
                 "trigger": _percentiles(self.latency_trigger_ms),
