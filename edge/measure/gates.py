@@ -18,7 +18,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import chdtri  # chi-square quantile; scipy.stats is a heavy import
 
 from edge.measure.types import Rejection, StemObservation
 
@@ -99,7 +99,7 @@ def slice_agreement(
     w = 1 / s**2
     m = (w * d).sum() / w.sum()
     stat = float((w * (d - m) ** 2).sum())
-    return "slice_agreement" if stat > chi2.ppf(1 - alpha, len(d) - 1) else None
+    return "slice_agreement" if stat > chdtri(len(d) - 1, alpha) else None
 
 
 @dataclass

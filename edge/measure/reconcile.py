@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtri  # chi-square quantile; scipy.stats is a heavy import
 
 from edge.measure.errors import MeasureError
 
@@ -76,7 +76,7 @@ def reconcile_chi2(
     while len(keep) > 1:
         sub = np.ix_(keep, keep)
         stat = _chi2(values[keep], cov[sub])
-        if stat <= chi2_dist.ppf(1 - alpha, len(keep) - 1):
+        if stat <= chdtri(len(keep) - 1, alpha):
             break
         best = None
         for j in keep:
