@@ -359,9 +359,9 @@ def test_quiet_streams_hand_the_open_chunk_to_the_os(tmp_path):
     assert [m.host_ns for m in got] == [m.host_ns for m in msgs]
 
 
-def test_shutdown_drain_is_bounded_and_the_outputs_are_written(tmp_path):
-    """A backlog the pipeline cannot finish within ``shutdown_drain_s`` is counted, not waited
-    for: the daemon still writes the map and the outputs and exits."""
+def _start_in_thread(tmp_path, daemon_keys: str):
+    """A Daemon (default rig, no LiDAR, no recording, ``daemon_keys`` added to its [daemon]
+    section) running in a thread, once its worker exists: (daemon, thread, [rc], output dir)."""
     import time
 
     from edge.daemon.daemon import Daemon
@@ -371,7 +371,7 @@ def test_shutdown_drain_is_bounded_and_the_outputs_are_written(tmp_path):
     rig.write_text(DEFAULT_RIG_TOML)
     out = tmp_path / "out"
     cfg = parse_config(
-        f'[daemon]\nrig = "{rig}"\noutput_dir = "{out}"\nshutdown_drain_s = 0.5\n'
+        f'[daemon]\nrig = "{rig}"\noutput_dir = "{out}"\n{daemon_keys}'
         "[daemon.lidar]\nenabled = false\n[daemon.recording]\nenabled = false\n",
         "edge.toml",
     )
@@ -382,6 +382,15 @@ def test_shutdown_drain_is_bounded_and_the_outputs_are_written(tmp_path):
     deadline = time.monotonic() + 30.0
     while not hasattr(daemon, "worker") and time.monotonic() < deadline:
         time.sleep(0.01)
+    return daemon, thread, rc, out
+
+
+def test_shutdown_drain_is_bounded_and_the_outputs_are_written(tmp_path):
+    """A backlog the pipeline cannot finish within ``shutdown_drain_s`` is counted, not waited
+    for: the daemon still writes the map and the outputs and exits."""
+    import time
+
+    daemon, thread, rc, out = _start_in_thread(tmp_path, "shutdown_drain_s = 0.5\n")
     slow = daemon.worker.pipeline.push
 
     def push(msg):
@@ -455,31 +464,19 @@ def test_live_pose_history_is_trimmed_so_memory_stays_flat(tmp_path):
     newest pose is still answered."""
     import time
 
-    from edge.daemon.daemon import Daemon
-    from edge.sim.rigdefaults import DEFAULT_RIG_TOML
-
-    rig = tmp_path / "rig.toml"
-    rig.write_text(DEFAULT_RIG_TOML)
-    out = tmp_path / "out"
-    cfg = parse_config(
-        f'[daemon]\nrig = "{rig}"\noutput_dir = "{out}"\npose_keep_s = 5.0\n'
-        "measure_workers = 0\n[daemon.lidar]\nenabled = false\n"
-        "[daemon.recording]\nenabled = false\n",
-        "edge.toml",
-    )
-    daemon = Daemon(cfg, source="edge.toml")
-    rc: list[int] = []
-    thread = threading.Thread(target=lambda: rc.append(daemon.run(install_signals=False)))
-    thread.start()
+    daemon, thread, rc, out = _start_in_thread(tmp_path, "pose_keep_s = 5.0\nmeasure_workers = 0\n")
     deadline = time.monotonic() + 30.0
-    while not hasattr(daemon, "worker") and time.monotonic() < deadline:
-        time.sleep(0.01)
     messages = _pose_messages(20.0)
     for m in messages:
         daemon.queue.push(m)
     while sum(daemon.worker.processed.values()) < len(messages) and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(1.5)  # the worker trims once a second
+    def span_s() -> float:
+        t = daemon.worker.pipeline.track.fixes()[0]
+        return (int(t[-1]) - int(t[0])) / 1e9 if len(t) else 0.0
+
+    while span_s() > 5.3 and time.monotonic() < deadline:  # the worker trims once a second
+        time.sleep(0.05)
     daemon.request_stop()
     thread.join(30.0)
     assert not thread.is_alive() and rc == [0]

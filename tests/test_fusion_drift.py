@@ -10,8 +10,9 @@ import pytest
 
 from edge.fusion import FusionConfig, TreeMap
 from edge.fusion.drift import DriftMoments, gm_average_factor, map_tau_s
+from edge.fusion.observation import sqrtm_psd
 from edge.fusion.synthetic import T0_NS, TrueTree, drive_by, observation
-from edge.fusion.track import Track, sqrtm_psd
+from edge.fusion.track import Track
 
 CHI2_95_2DOF = 5.991464547107979
 GNSS_TAU_S = 10.0

@@ -3,6 +3,9 @@
 - :mod:`edge.fusion.config`: :class:`FusionConfig`, the ``[fusion]`` section of the config.
 - :mod:`edge.fusion.track`: one tree's Kalman state, its systematic floor and its lifecycle.
 - :mod:`edge.fusion.treemap`: :class:`TreeMap`, association, lifecycle and duplicate merging.
+- :mod:`edge.fusion.observation`: a stem observation's validity, vector and covariances.
+- :mod:`edge.fusion.overlap`: whether two confirmed tracks are one stem under a drifting GNSS.
+- :mod:`edge.fusion.grid`: the map's grid hash of track ids by position.
 - :mod:`edge.fusion.temporal`: the residual-learning paper's temporal DBH filters.
 - :mod:`edge.fusion.drift`: the drifting GNSS bias: its correlation time read from the map,
   the share of it a tree's observations average out.

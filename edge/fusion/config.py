@@ -50,7 +50,7 @@ class FusionConfig:
     shadow_overlap: also hide a confirmed track whose centre lies on the rim of the stem of a
         track with more observations, outside it by no more than their random errors and the
         GNSS drift between their scans explain (chi-square 1 dof at ``merge_probability``;
-        edge.fusion.track.drift_offset_covariance): partial arcs of a thick stem put on its
+        edge.fusion.overlap.drift_offset_covariance): partial arcs of a thick stem put on its
         rim by the drift of their few scans. Without drift (RTK fixed: tau infinite) only the
         random errors are left, and the rule is the plain inside rule within a few mm.
     """

@@ -43,6 +43,13 @@ from filterpy.kalman import KalmanFilter
 
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
+from edge.fusion.observation import (
+    observation_vector,
+    psd_clip,
+    random_covariance,
+    sqrtm_psd,
+    systematic_covariance,
+)
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
@@ -90,45 +97,6 @@ class TreeEstimate:
         """Correlation of the east and north errors."""
         denom = np.sqrt(self.cov_en[0, 0] * self.cov_en[1, 1])
         return float(self.cov_en[0, 1] / denom) if denom > 0 else 0.0
-
-
-def observation_vector(obs: StemObservation) -> np.ndarray:
-    """(east m, north m, dbh cm) of one observation."""
-    return np.array([obs.east_m, obs.north_m, obs.dbh_cm], dtype=np.float64)
-
-
-def random_covariance(obs: StemObservation) -> np.ndarray:
-    """(3, 3) covariance of an observation's random part (m^2 / cm^2)."""
-    cov = np.zeros((3, 3))
-    cov[:2, :2] = np.asarray(obs.cov_en_random, dtype=np.float64)
-    cov[2, 2] = obs.sigma_dbh_random_cm**2
-    return cov
-
-
-def systematic_covariance(obs: StemObservation) -> np.ndarray:
-    """(3, 3) covariance of an observation's systematic part (m^2 / cm^2)."""
-    cov = np.zeros((3, 3))
-    cov[:2, :2] = np.asarray(obs.cov_en_systematic, dtype=np.float64)
-    cov[2, 2] = obs.sigma_dbh_systematic_cm**2
-    return cov
-
-
-def sqrtm_psd(cov: np.ndarray) -> np.ndarray:
-    """The symmetric square root of a (2, 2) positive semi-definite matrix (closed form:
-    (A + sqrt(det A) I) / sqrt(trace A + 2 sqrt(det A)); zero for the zero matrix)."""
-    a = 0.5 * (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T)
-    root_det = math.sqrt(max(float(np.linalg.det(a)), 0.0))
-    scale = float(np.trace(a)) + 2.0 * root_det
-    if scale <= 0.0:
-        return np.zeros((2, 2))
-    return (a + root_det * np.eye(2)) / math.sqrt(scale)
-
-
-def psd_clip(cov: np.ndarray) -> np.ndarray:
-    """A symmetric matrix with its negative eigenvalues set to zero."""
-    a = 0.5 * (cov + cov.T)
-    vals, vecs = np.linalg.eigh(a)
-    return (vecs * np.clip(vals, 0.0, None)) @ vecs.T
 
 
 def _weights(r: np.ndarray) -> tuple[float, float]:
@@ -424,29 +392,6 @@ class Track:
             last_seen_ns=self.last_seen_ns,
             units=self.units,
         )
-
-
-def drift_offset_covariance(a: Track, b: Track, gnss_tau_s: float) -> np.ndarray:
-    """(2, 2) covariance (m^2) of the horizontal offset between two tracks' estimates that their
-    random errors and the GNSS drift between their observation times give: P_a + P_b + C (K_aa
-    + K_bb - 2 K_ab), C the mean GNSS-bias covariance of the two, K the correlation factors of
-    their weighted observation times (edge.fusion.drift.gm_cross_factor). Two tracks seen in
-    the same scans share their GNSS error and keep only the random part; a track seen for a
-    second while the other was averaged over a pass carries the drift of that second. The
-    other systematic parts (shape, heading, extrinsics) are left out: a partial arc's shape
-    error is what puts a bad reading where it is. Zero drift share when either track has no
-    drift moments or tau is infinite."""
-    p = a.p_random[:2, :2] + b.p_random[:2, :2]
-    if a.drift is None or b.drift is None or not math.isfinite(gnss_tau_s):
-        return p
-    ta, wa = a.gnss_weights()
-    tb, wb = b.gnss_weights()
-    share = (
-        a.gnss_average_factor(gnss_tau_s)
-        + b.gnss_average_factor(gnss_tau_s)
-        - 2.0 * gm_cross_factor(ta, wa, tb, wb, gnss_tau_s)
-    )
-    return p + max(share, 0.0) * 0.5 * (a.drift.mean_c + b.drift.mean_c)
 
 
 def _tokens(based_on: str, source: str) -> tuple[str, ...]:

@@ -48,88 +48,20 @@ from scipy.stats import chi2
 
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import map_tau_s
-from edge.fusion.temporal import DbhSeries
-from edge.fusion.track import (
-    Track,
-    TrackStatus,
-    TreeEstimate,
-    drift_offset_covariance,
+from edge.fusion.grid import TrackGrid
+from edge.fusion.observation import (
+    invalid_reason,
     observation_vector,
     random_covariance,
     systematic_covariance,
 )
+from edge.fusion.overlap import on_rim
+from edge.fusion.temporal import DbhSeries
+from edge.fusion.track import Track, TrackStatus, TreeEstimate
 from edge.measure.types import StemObservation
 
 _BIG = 1e12
 log = logging.getLogger(__name__)
-
-
-def invalid_reason(obs: StemObservation) -> str | None:
-    """Why an observation cannot be fused (None when it can): non-finite or non-positive values,
-    a random covariance that is not positive definite, a systematic one that is not PSD."""
-    values = (obs.east_m, obs.north_m, obs.dbh_cm, obs.sigma_dbh_random_cm)
-    if not all(math.isfinite(v) for v in values) or not math.isfinite(obs.sigma_dbh_systematic_cm):
-        return "non_finite"
-    if obs.dbh_cm <= 0 or obs.sigma_dbh_random_cm <= 0 or obs.sigma_dbh_systematic_cm < 0:
-        return "non_positive_dbh_or_sigma"
-    r = np.asarray(obs.cov_en_random, dtype=np.float64)
-    s = np.asarray(obs.cov_en_systematic, dtype=np.float64)
-    if (
-        r.shape != (2, 2)
-        or s.shape != (2, 2)
-        or not (np.isfinite(r).all() and np.isfinite(s).all())
-    ):
-        return "bad_covariance"
-    for cov, strict in ((r, True), (s, False)):
-        a, b, c, d = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 0]), float(cov[1, 1])
-        if abs(b - c) > 1e-9 * max(abs(a), abs(d), 1e-30):
-            return "bad_covariance"
-        det = a * d - b * c
-        if strict and not (a > 0 and det > 0):  # positive definite
-            return "bad_covariance"
-        if not strict and not (a >= 0 and d >= 0 and det >= -1e-12 * max(a * d, 1e-30)):
-            return "bad_covariance"  # positive semi-definite
-    return None
-
-
-class _Grid:
-    """A grid hash of track ids by horizontal position (cells of ``cell_m`` metres)."""
-
-    def __init__(self, cell_m: float) -> None:
-        self.cell_m = cell_m
-        self._cells: dict[tuple[int, int], list[int]] = {}
-        self._where: dict[int, tuple[int, int]] = {}
-
-    def cell(self, east_m: float, north_m: float) -> tuple[int, int]:
-        return (math.floor(east_m / self.cell_m), math.floor(north_m / self.cell_m))
-
-    def put(self, track_id: int, east_m: float, north_m: float) -> None:
-        key = self.cell(east_m, north_m)
-        old = self._where.get(track_id)
-        if old == key:
-            return
-        if old is not None:
-            self._cells[old].remove(track_id)
-            if not self._cells[old]:
-                del self._cells[old]
-        self._cells.setdefault(key, []).append(track_id)
-        self._where[track_id] = key
-
-    def remove(self, track_id: int) -> None:
-        key = self._where.pop(track_id, None)
-        if key is not None:
-            self._cells[key].remove(track_id)
-            if not self._cells[key]:
-                del self._cells[key]
-
-    def near(self, east_m: float, north_m: float) -> list[int]:
-        """Ids in the 3 x 3 cells around a point (every track within one cell size), sorted."""
-        cx, cy = self.cell(east_m, north_m)
-        found: list[int] = []
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                found.extend(self._cells.get((cx + dx, cy + dy), ()))
-        return sorted(found)
 
 
 class TreeMap:
@@ -144,7 +76,7 @@ class TreeMap:
         self.gate_d2 = float(chi2.ppf(self.config.gate_probability, 3))
         self.merge_d2 = float(chi2.ppf(self.config.merge_probability, 3))
         self._tracks: dict[int, Track] = {}
-        self._grid = _Grid(self.config.search_radius_m)
+        self._grid = TrackGrid(self.config.search_radius_m)
         self.next_id = 1
         self.batches = 0
         self.clock_ns: int | None = None
@@ -174,7 +106,7 @@ class TreeMap:
         self._tracks = {}
         self._tentative = set()
         self._tau_cache = {}
-        self._grid = _Grid(self.config.search_radius_m)
+        self._grid = TrackGrid(self.config.search_radius_m)
         for track in tracks:
             self._tracks[track.track_id] = track
             self._grid.put(track.track_id, track.x[0], track.x[1])
@@ -411,28 +343,15 @@ class TreeMap:
                 taus.append(cached[1])
         return float(np.median(np.array(taus))) if taus else math.inf
 
-    def _on_rim(self, weak: Track, strong: Track, distance_m: float, tau_s: float) -> bool:
-        """Whether the weaker track's centre lies inside the stronger's stem or outside it by no
-        more than their random errors and the GNSS drift between their observation times
-        explain (:func:`drift_offset_covariance` along the line between them, chi-square 1 dof
-        at ``merge_probability``): a partial-arc reading's centre lies inside the stem it is a
-        piece of, until the drift of its few scans moves it."""
-        excess = distance_m - max(strong.x[2], 0.0) / 200.0
-        if excess <= 0.0:
-            return True
-        u = (weak.x[:2] - strong.x[:2]) / distance_m
-        var = float(u @ drift_offset_covariance(weak, strong, tau_s) @ u)
-        var += (strong.p_random[2, 2] + strong.s_systematic[2, 2]) / 200.0**2
-        return excess * excess <= self.overlap_d2 * var
-
     def shadowed(self) -> list[int]:
-        """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed track
-        with more observations (ties: the lower id wins), or has such a track inside its own;
-        with ``config.shadow_overlap`` also when it lies on the rim of such a stem within
-        what the GNSS drift between the two tracks' scans explains (:meth:`_on_rim`): partial
-        arcs of a thick stem seen in a few scans whose GNSS error the stem's average over its
-        pass does not share. A small stem touching a thick one, seen in the same scans, shares
-        their GNSS error and stays a tree."""
+        """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed
+        track with more observations (ties: the lower id wins), or has such a track inside
+        its own; with ``config.shadow_overlap`` also when it lies on the rim of such a stem
+        within what the GNSS drift between the two tracks' scans explains
+        (:func:`edge.fusion.overlap.on_rim`): partial arcs of a thick stem seen in a few
+        scans whose GNSS error the stem's average over its pass does not share. A small stem
+        touching a thick one, seen in the same scans, shares their GNSS error and stays a
+        tree."""
         confirmed = {
             t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED
         }
@@ -448,9 +367,10 @@ class TreeMap:
                 inside = distance < max(a.x[2], b.x[2], 0.0) / 200.0
                 weaker, stronger = (b, a) if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) \
                     else (a, b)
-                if inside or (
-                    self.config.shadow_overlap and self._on_rim(weaker, stronger, distance, tau)
-                ):
+                rim = self.config.shadow_overlap and on_rim(
+                    weaker, stronger, distance, tau, self.overlap_d2
+                )
+                if inside or rim:
                     out.add(weaker.track_id)
         return sorted(out)
 
