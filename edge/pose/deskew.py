@@ -58,10 +58,12 @@ def deskew(
     R_base_lidar = lidar.rotation()
     t_base_lidar = np.asarray(lidar.xyz, float)
     p_base = np.asarray(xyz_lidar, float) @ R_base_lidar.T + t_base_lidar
-    R = poses.R_site_base[inverse]
-    site = np.einsum("nij,nj->ni", R, p_base) + poses.p_site_base[inverse]
+    # np.take of flat rows: the same gather as poses.R_site_base[inverse], at half its cost
+    R = np.take(poses.R_site_base.reshape(-1, 9), inverse, axis=0).reshape(-1, 3, 3)
+    site = np.einsum("nij,nj->ni", R, p_base) + np.take(poses.p_site_base, inverse, axis=0)
     origin_site = np.einsum("kij,j->ki", poses.R_site_base, t_base_lidar) + poses.p_site_base
-    return site, origin_site[inverse], poses.valid[inverse], at_extra
+    return (site, np.take(origin_site, inverse, axis=0), np.take(poses.valid, inverse),
+            at_extra)
 
 
 def _take(poses: Poses, sel: slice) -> Poses:

@@ -17,8 +17,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
+from edge.pose.quaternion import quat_to_matrix, rot_z, slerp, yaw_zyx
 from edge.pose.series import Series
 from edge.rig import GnssRig, Mount
 
@@ -262,30 +262,29 @@ class PoseTrack:
     ) -> tuple[np.ndarray, np.ndarray]:
         n = len(t)
         t_lo, t_hi = int(t.min()), int(t.max())
+        R_imu = None  # R_site_base from the IMU: its roll and pitch are kept, its yaw replaced
         if len(self._attitudes) and self.R_base_imu is not None:
-            r_site_base = self._imu_base(t)
-            roll_pitch = r_site_base
-            yaw = r_site_base.as_euler("ZYX")[:, 0]
+            R_imu = self._imu_base(t)
+            yaw_imu = yaw_zyx(R_imu)
+            yaw = yaw_imu
             yaw_sigma = np.full(n, self._imu_yaw_sigma)
         else:
-            roll_pitch = None
             yaw = np.zeros(n)
             yaw_sigma = np.full(n, np.pi)
-        if len(self._headings) and roll_pitch is not None:
+        if len(self._headings) and R_imu is not None:
             yaw = yaw + self._heading_offset(t)
             yaw_sigma = np.full(n, self._heading_sigma)
         elif len(self._headings):
             ht, hy = (a[self._headings.window(t_lo, t_hi)] for a in self.headings())
             yaw = np.interp((t - ht[0]).astype(float), (ht - ht[0]).astype(float), np.unwrap(hy))
             yaw_sigma = np.full(n, self._heading_sigma)
-        elif roll_pitch is None and len(frel) > 1:
+        elif R_imu is None and len(frel) > 1:
             yaw = self._course(rel, frel, enu)
             yaw_sigma = np.full(n, self._course_sigma)
-        if roll_pitch is None:
-            return Rotation.from_euler("z", yaw[:, None]).as_matrix().reshape(n, 3, 3), yaw_sigma
-        _, pitch, roll = roll_pitch.as_euler("ZYX").T
-        R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
-        return R.reshape(n, 3, 3), yaw_sigma
+        if R_imu is None:
+            return rot_z(yaw), yaw_sigma
+        # Rz(yaw) Ry(pitch) Rx(roll) = Rz(yaw - yaw_imu) R_imu: the IMU's roll and pitch kept
+        return rot_z(yaw - yaw_imu) @ R_imu, yaw_sigma
 
     def _heading_offset(self, t: np.ndarray) -> np.ndarray:
         """GNSS heading minus IMU yaw (rad), averaged over the headings within
@@ -298,7 +297,7 @@ class PoseTrack:
         end = self._headings.count_upto(self._upto) or None
         ht, hy = (a[self._headings.window(int(t.min()) - w, int(t.max()) + w, 1, end)]
                   for a in self.headings())
-        d = hy - self._imu_base(ht).as_euler("ZYX")[:, 0]
+        d = hy - yaw_zyx(self._imu_base(ht))
         d = d[0] + np.angle(np.exp(1j * (d - d[0])))  # no wrap between samples
         csum = np.concatenate([[0.0], np.cumsum(d)])
         lo = np.searchsorted(ht, t - w, side="left")
@@ -308,17 +307,12 @@ class PoseTrack:
         hi = np.where(empty, lo + 1, hi)
         return (csum[hi] - csum[lo]) / (hi - lo)
 
-    def _imu_base(self, t: np.ndarray) -> Rotation:
-        """R_site_base from the IMU orientations at ``t`` (slerp; held past either end)."""
+    def _imu_base(self, t: np.ndarray) -> np.ndarray:
+        """(N, 3, 3) R_site_base from the IMU orientations at ``t`` (slerp; held past either
+        end)."""
         t_lo, t_hi = int(t.min()), int(t.max())
         at, q = (a[self._attitudes.window(t_lo, t_hi)] for a in self._attitudes.arrays())
-        rots = Rotation.from_quat(q[:, [1, 2, 3, 0]])  # scipy wants x, y, z, w
-        if len(at) > 1:
-            tc = np.clip(t, at[0], at[-1])
-            r_site_imu = Slerp((at - at[0]).astype(float), rots)((tc - at[0]).astype(float))
-        else:
-            r_site_imu = Rotation.concatenate([rots[0]] * len(t))
-        return r_site_imu * Rotation.from_matrix(self.R_base_imu.T)
+        return quat_to_matrix(slerp(at, q, t)) @ self.R_base_imu.T
 
     def _course(self, rel: np.ndarray, frel: np.ndarray, enu: np.ndarray) -> np.ndarray:
         """Yaw from the direction of travel, held through stops (speed below the minimum)."""
