@@ -177,8 +177,21 @@ def test_framer_one_bit_flip_costs_at_most_its_frame(
     framer = XbusFramer()
     frames = _feed_all(framer, bytes(data), [])
     # A flipped bit always breaks the owner's 8-bit checksum (or its preamble, bus id or length),
-    # so the owner is dropped and every other frame comes through.
-    assert frames == [p for k, p in enumerate(picks) if k != owner]
+    # so the owner is dropped and every other frame comes through. The protocol's limit: a false
+    # frame starting inside the owner's bytes (its payload holds 0xFA 0xFF) passes the bus id
+    # and the checksum by chance (1 in 256) and may swallow the start of the frames after it.
+    ends = [*starts, len(data)]
+    spans = list(zip([0, *starts], ends, strict=True))
+    false = [f for f in frames if f not in picks]
+    lost_until = spans[owner][1]
+    if false:
+        assert len(false) == 1
+        at = bytes(data).find(false[0], spans[owner][0] + 1)
+        assert spans[owner][0] < at < spans[owner][1]
+        lost_until = at + len(false[0])
+    kept = [p for k, p in enumerate(picks)
+            if k != owner and not (k > owner and spans[k][0] < lost_until)]
+    assert [f for f in frames if f in picks] == kept
     assert _accounted(framer, frames) == len(data)
 
 

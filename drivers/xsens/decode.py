@@ -12,6 +12,7 @@ import datetime as dt
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -47,6 +48,27 @@ def decode_floats(data: bytes, fmt: NumberFormat) -> np.ndarray:
         fixed = (raw["int"].astype(np.int64) << 32) | raw["frac"].astype(np.int64)
         return fixed.astype(np.float64) / 2.0**32
     raise XsensError(f"unknown number format {fmt!r}")
+
+
+_FORMATS = tuple(NumberFormat(k) for k in range(4))  # by XDI bits 0-1 (an enum call is slow)
+_FRAMES = {f.value: f for f in CoordFrame}
+
+
+@lru_cache(maxsize=64)
+def _float_struct(fmt: NumberFormat, count: int) -> struct.Struct:
+    code = {NumberFormat.FLOAT32: "f", NumberFormat.FLOAT64: "d", NumberFormat.FP1220: "i"}[fmt]
+    return struct.Struct(f">{count}{code}")
+
+
+def _unpack_floats(data: bytes, fmt: NumberFormat, count: int) -> tuple[float, ...]:
+    """``decode_floats`` as a tuple of Python floats, with struct for the 4- and 8-byte
+    formats (an item has 1-9 values: numpy's per-call overhead would dominate)."""
+    if fmt == NumberFormat.FP1632:
+        return tuple(float(x) for x in decode_floats(data, fmt))
+    vals = _float_struct(fmt, count).unpack(data)
+    if fmt == NumberFormat.FP1220:
+        return tuple(v / 2.0**20 for v in vals)
+    return vals
 
 
 # --------------------------------------------------------------------------- MTData2 decoding
@@ -96,13 +118,22 @@ def _decode_utc(data: bytes) -> tuple[int, bool] | None:
     ns, year, month, day, hour, minute, second, flags = _UTC_STRUCT.unpack(data)
     if ns >= 1_000_000_000:
         return None
+    seconds = _utc_seconds(year, month, day, hour, minute, second)
+    if seconds is None:
+        return None
+    return seconds * 1_000_000_000 + ns, bool(flags & UTC_FLAG_VALID_UTC)
+
+
+@lru_cache(maxsize=16)  # one date-time per second, at an IMU's 100-400 Hz
+def _utc_seconds(year: int, month: int, day: int, hour: int, minute: int, second: int
+                 ) -> int | None:
+    """Seconds since the Unix epoch; None for an impossible date or time."""
     try:
         t = dt.datetime(year, month, day, hour, minute, min(second, 59), tzinfo=dt.UTC)
     except ValueError:
         return None
     # A leap second (second == 60) is folded onto :59 plus one second.
-    seconds = calendar.timegm(t.timetuple()) + (second - 59 if second > 59 else 0)
-    return seconds * 1_000_000_000 + ns, bool(flags & UTC_FLAG_VALID_UTC)
+    return calendar.timegm(t.timetuple()) + (second - 59 if second > 59 else 0)
 
 
 def decode_mtdata2(payload: bytes) -> MtData2:
@@ -127,14 +158,14 @@ def decode_mtdata2(payload: bytes) -> MtData2:
         group = xdi & 0xFFF0
         if group in _FLOAT_ITEMS:
             name, count = _FLOAT_ITEMS[group]
-            fmt = NumberFormat(xdi & 0x3)
+            fmt = _FORMATS[xdi & 0x3]
             frame_bits = xdi & 0xC
             if frame_bits == 0xC or size != count * _FORMAT_SIZE[fmt]:
                 skipped["bad_size" if frame_bits != 0xC else "unknown_xdi"] += 1
                 if frame_bits == 0xC:
                     unknown.append(xdi)
                 continue
-            vals = tuple(float(x) for x in decode_floats(data, fmt))
+            vals = _unpack_floats(data, fmt, count)
             if name in _SCALAR_FLOATS:
                 values[name] = vals[0]
             elif name == "rotation_matrix":
@@ -142,7 +173,7 @@ def decode_mtdata2(payload: bytes) -> MtData2:
                 values[name] = tuple(tuple(vals[r + 3 * c] for c in range(3)) for r in range(3))
             else:
                 values[name] = vals
-            frames[name] = CoordFrame(frame_bits)
+            frames[name] = _FRAMES[frame_bits]
             formats[name] = fmt
         elif xdi in _INT_ITEMS:
             name, fmt_str = _INT_ITEMS[xdi]

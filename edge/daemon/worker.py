@@ -56,7 +56,7 @@ def _percentiles(values: deque[float]) -> dict[str, float | int | None]:
 class _NoGyroLog:
     """What the daemon's pipeline has instead of a GyroLog (see PipelineWorker)."""
 
-    def push(self, _msg: RawMessage) -> None:
+    def add(self, _sensor_ns: int, _data: object) -> None:
         return None
 
 

@@ -1,7 +1,9 @@
 """The camera intake: holds the encoded frames as they arrive and, for each LiDAR window, decodes
 and runs the stem detector on the one frame nearest the window's mid time (within
 ``max_frame_age_s``); every other frame is dropped undecoded, so a 10 fps camera costs about two
-decodes and detections per second at the default five-sweep windows.
+decodes and detections per second at the default five-sweep windows. The decoding and detection
+run on the intake's detector thread (``request``) while the pipeline finds the window's LiDAR
+stems: on a 2-core box that keeps them off the LiDAR path's critical path.
 
 Frames are JPEG or PNG (``CameraFrame.format``); JPEG is decoded at 1/``decode_scale`` of its
 size straight from the DCT (OpenCV's reduced modes), as the detector letterboxes to its input
@@ -14,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter, deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,6 +144,7 @@ class CameraIntake:
         self.timings: Counter[str] = Counter()
         self._frames: deque[CameraFrame] = deque()
         self._cache: FrameDetections | None = None
+        self._executor: ThreadPoolExecutor | None = None  # the detector thread, on first use
 
     def push(self, frame: CameraFrame) -> None:
         self.counters["frames"] += 1
@@ -157,6 +161,14 @@ class CameraIntake:
         """The detections of the frame nearest ``t_ns`` (int64 ns) within ``max_frame_age_s``,
         decoding and detecting it once; None when there is no such frame (or it is
         undecodable). Frames older than the chosen one are released."""
+        return self.request(t_ns).result()
+
+    def request(self, t_ns: int) -> DetectionRequest:
+        """``detections_for`` in two steps: the frame is chosen (and older ones released) now,
+        its decoding and detection start on the intake's detector thread, and the request's
+        ``result()`` waits for them (onnxruntime and OpenCV's decoder release the GIL, so the
+        caller's own work on the LiDAR window runs meanwhile). The outcome is the same as
+        ``detections_for``'s; requests must be resolved in the order they were made."""
         max_age = int(self.config.max_frame_age_s * 1e9)
         frame = self._nearest(t_ns)
         cached = self._cache
@@ -165,27 +177,41 @@ class CameraIntake:
             and abs(cached.t_ns - t_ns) <= max_age
             and (frame is None or abs(cached.t_ns - t_ns) <= abs(frame.sensor_ns - t_ns))
         ):
-            return cached
+            return DetectionRequest(self, None, None, cached)
         if frame is None or abs(frame.sensor_ns - t_ns) > max_age:
             self.counters["windows_without_frame"] += 1
-            return None
+            return DetectionRequest(self, None, None, None)
         while self._frames and self._frames[0].sensor_ns < frame.sensor_ns:
             self._frames.popleft()
             self.counters["frames_skipped"] += 1
         self._frames.popleft()
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="detector")
         scale = self._scale(frame)
+        return DetectionRequest(self, frame, self._executor.submit(self._run, frame, scale), None)
+
+    def _run(self, frame: CameraFrame, scale: int) -> tuple[list[Detection] | None, int, float,
+                                                             float]:
+        """On the detector thread: (detections or None when undecodable, the decode scale,
+        decode seconds, detect seconds)."""
         start = time.perf_counter()
         image = decode_frame(frame, scale)
-        self.timings["camera_decode"] += time.perf_counter() - start
+        decoded = time.perf_counter()
         if image is None:
+            return None, scale, decoded - start, 0.0
+        found = self.detector.detect(image)
+        return found, scale, decoded - start, time.perf_counter() - decoded
+
+    def _resolve(self, frame: CameraFrame, outcome: tuple) -> FrameDetections | None:
+        found, scale, decode_s, detect_s = outcome
+        self.timings["camera_decode"] += decode_s
+        if found is None:
             self.counters["frames_undecodable"] += 1
             log.warning("camera frame %d (%s, %d bytes): undecodable, skipped", frame.sensor_ns,
                         frame.format, len(frame.data))
             return None
         scale = scale if frame.format == "jpeg" else 1
-        start = time.perf_counter()
-        found = self.detector.detect(image)
-        self.timings["camera_detect"] += time.perf_counter() - start
+        self.timings["camera_detect"] += detect_s
         self.counters["frames_detected"] += 1
         kept = [_scaled(d, scale) for d in found if d.score >= self.config.score_threshold]
         self.counters["detections"] += len(kept)
@@ -213,6 +239,31 @@ class CameraIntake:
     def finish(self) -> None:
         self.counters["frames_unused"] += len(self._frames)
         self._frames.clear()
+        self.close()
+
+    def close(self) -> None:
+        """Stop the detector thread (after the detection in progress; idempotent)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+
+@dataclass
+class DetectionRequest:
+    """A frame chosen by ``CameraIntake.request``: its detections once ``result()`` is called
+    (``ready``: known without a frame to detect: the cached one, or None)."""
+
+    intake: CameraIntake
+    frame: CameraFrame | None
+    future: Future | None
+    ready: FrameDetections | None
+
+    def result(self) -> FrameDetections | None:
+        if self.future is None or self.frame is None:
+            return self.ready
+        future, self.future = self.future, None
+        self.ready = self.intake._resolve(self.frame, future.result())
+        return self.ready
 
 
 def _scaled(det: Detection, scale: int) -> Detection:

@@ -70,21 +70,23 @@ class ImuIntake:
         self.track = track
         self.counters: Counter[str] = Counter()
 
-    def push(self, msg: XbusMessage) -> None:
+    def push(self, msg: XbusMessage) -> xsens.MtData2 | None:
+        """Adds the frame's orientation to the track; returns the decoded MTData2 record (None
+        for another message or a bad frame, counted) for other users of the IMU data."""
         try:
             frame = xsens.parse_frame(msg.frame)
             if frame.mid != xsens.MID_MTDATA2:
                 self.counters["other_message"] += 1
-                return
+                return None
             data = xsens.decode_mtdata2(frame.payload)
         except xsens.XsensError:
             self.counters["bad_frame"] += 1
-            return
+            return None
         if data.quaternion is None:
             self.counters["no_orientation"] += 1
-            return
-        if data.frames.get("quaternion", xsens.CoordFrame.ENU) != xsens.CoordFrame.ENU:
+        elif data.frames.get("quaternion", xsens.CoordFrame.ENU) != xsens.CoordFrame.ENU:
             self.counters["orientation_not_enu"] += 1
-            return
-        self.track.add_attitude(msg.sensor_ns, tuple(float(v) for v in data.quaternion))
-        self.counters["attitudes"] += 1
+        else:
+            self.track.add_attitude(msg.sensor_ns, data.quaternion)
+            self.counters["attitudes"] += 1
+        return data

@@ -148,8 +148,8 @@ class Pipeline:
             case NmeaSentence():
                 self.gnss.push(msg)
             case XbusMessage():
-                self.imu.push(msg)
-                self.gyro.push(msg)
+                if (data := self.imu.push(msg)) is not None:
+                    self.gyro.add(msg.sensor_ns, data)
             case CameraFrame() if self.camera is not None:
                 self.camera.push(msg)
             case CameraFrame():
@@ -194,8 +194,10 @@ class Pipeline:
         return self._collect(block_above=None)
 
     def close(self) -> None:
-        """Stop the measurement workers (``finish`` does; idempotent). Results not yet folded
-        are dropped."""
+        """Stop the measurement workers and the detector thread (``finish`` does; idempotent).
+        Results not yet folded are dropped."""
+        if self.camera is not None:
+            self.camera.close()
         for pool in self._pools:
             pool.close()
         self._pools = []
@@ -254,14 +256,14 @@ class Pipeline:
             counters.update(self._msg_counters)
             self._msg_counters.clear()
         pending = _Pending(window.t_last_ns, counters, rejections)
+        # the window's frame is decoded and detected on the detector thread meanwhile
+        request = self.camera.request(window.t_mid_ns) if self.camera is not None else None
         start = time.perf_counter()
         gz = self.ground.heights(window.xyz[:, 0], window.xyz[:, 1])
         candidates = find_stems(window.xyz, window.sensor_xyz, gz, self.config.stems, rejections)
         self.timings["stems"] += time.perf_counter() - start
         image: list[CameraCandidate] = []
-        frame = None
-        if self.camera is not None:
-            frame = self.camera.detections_for(window.t_mid_ns)
+        frame = request.result() if request is not None else None
         view = self._camera_view(frame, counters) if frame is not None else None
         if view is not None:
             start = time.perf_counter()

@@ -30,7 +30,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from drivers import xsens
-from drivers.messages import XbusMessage
 from edge.pose.track import PoseTrack
 
 _NS = 1_000_000_000
@@ -197,9 +196,9 @@ def estimate_offset(
 
 
 class GyroLog:
-    """Xsens MTData2 frames in (``push``, the same XbusMessage the pose track's intake gets);
+    """Decoded Xsens MTData2 records in (``add``: the ones the pose track's intake decoded);
     the yaw rate about the site up axis out: the rate of turn (sensor frame, rad/s) rotated by
-    the frame's orientation quaternion (sensor to ENU). Frames without both are counted."""
+    the record's orientation quaternion (sensor to ENU). Records without both are counted."""
 
     def __init__(self) -> None:
         self._t: list[int] = []
@@ -207,21 +206,13 @@ class GyroLog:
         self._q: list[tuple[float, float, float, float]] = []
         self.skipped = 0
 
-    def push(self, msg: XbusMessage) -> None:
-        try:
-            frame = xsens.parse_frame(msg.frame)
-            if frame.mid != xsens.MID_MTDATA2:
-                return
-            data = xsens.decode_mtdata2(frame.payload)
-        except xsens.XsensError:
-            self.skipped += 1
-            return
+    def add(self, sensor_ns: int, data: xsens.MtData2) -> None:
         if data.rate_of_turn is None or data.quaternion is None:
             self.skipped += 1
             return
-        self._t.append(msg.sensor_ns)
-        self._w.append(tuple(float(v) for v in data.rate_of_turn))
-        self._q.append(tuple(float(v) for v in data.quaternion))
+        self._t.append(sensor_ns)
+        self._w.append(data.rate_of_turn)
+        self._q.append(data.quaternion)
 
     def __len__(self) -> int:
         return len(self._t)
