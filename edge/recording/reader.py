@@ -14,6 +14,7 @@ import logging
 import struct
 import zlib
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -122,42 +123,60 @@ class RecordingReader:
 
     def messages(self) -> Iterator[tuple[Channel, Message]]:
         """Every message of the data section in file order, with its channel. Damage is recorded
-        in :attr:`damage` (and logged) instead of raised."""
+        in :attr:`damage` (and logged) instead of raised.
+
+        The next record is read and parsed (a chunk decompressed: zstd releases the GIL) on a
+        read-ahead thread while the messages of the current one are consumed; damage is still
+        recorded in file order, when the scan reaches it."""
         last_log: int | None = None
-        while True:
-            offset = self._file.tell()
-            head = self._file.read(_RECORD_HEAD.size)
-            if len(head) == 0:
-                if not self.contents.complete:
-                    self._damaged(offset, 0, "file ends without a footer", last_log)
-                return
-            if len(head) < _RECORD_HEAD.size:
-                self._damaged(offset, self.size - offset, "truncated record header", last_log)
-                return
-            opcode, length = _RECORD_HEAD.unpack(head)
-            end = offset + _RECORD_HEAD.size + length
-            if end > self.size:
-                self._damaged(offset, self.size - offset, "truncated record", last_log)
-                return
-            body = self._file.read(length)
-            self.bytes_read = end
-            if opcode == Opcode.FOOTER or opcode == Opcode.DATA_END:
-                self.contents.complete = True
-                return
-            try:
-                records = self._parse(opcode, body)
-            except Exception as exc:  # corrupt record: costs this record, not the file
-                self._damaged(offset, end - offset, f"corrupt record ({exc})", last_log)
-                continue
-            for record in records:
-                if isinstance(record, Message):
-                    channel = self.contents.channels.get(record.channel_id)
-                    if channel is None:
-                        continue
-                    last_log = record.log_time
-                    yield channel, record
-                else:
-                    self._note(record)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mcap-read") as pool:
+            ahead = self._read_ahead(pool)
+            while True:
+                record, future = ahead
+                if isinstance(record, Damage):
+                    if record.reason:
+                        self._damaged(record.offset, record.length, record.reason, last_log)
+                    return
+                offset, end, opcode = record
+                self.bytes_read = end
+                if opcode == Opcode.FOOTER or opcode == Opcode.DATA_END:
+                    self.contents.complete = True
+                    return
+                ahead = self._read_ahead(pool)
+                try:
+                    records = future.result()
+                except Exception as exc:  # corrupt record: costs this record, not the file
+                    self._damaged(offset, end - offset, f"corrupt record ({exc})", last_log)
+                    continue
+                for rec in records:
+                    if isinstance(rec, Message):
+                        channel = self.contents.channels.get(rec.channel_id)
+                        if channel is None:
+                            continue
+                        last_log = rec.log_time
+                        yield channel, rec
+                    else:
+                        self._note(rec)
+
+    def _read_ahead(self, pool: ThreadPoolExecutor
+                    ) -> tuple[tuple[int, int, int] | Damage, Future | None]:
+        """The next top-level record, (offset, end, opcode), with its parsing started on
+        ``pool``; or a Damage (reason "" at the end of a complete file) where the scan stops."""
+        offset = self._file.tell()
+        head = self._file.read(_RECORD_HEAD.size)
+        if len(head) == 0:
+            reason = "" if self.contents.complete else "file ends without a footer"
+            return Damage(offset, 0, reason, None), None
+        if len(head) < _RECORD_HEAD.size:
+            return Damage(offset, self.size - offset, "truncated record header", None), None
+        opcode, length = _RECORD_HEAD.unpack(head)
+        end = offset + _RECORD_HEAD.size + length
+        if end > self.size:
+            return Damage(offset, self.size - offset, "truncated record", None), None
+        if opcode == Opcode.FOOTER or opcode == Opcode.DATA_END:
+            return (offset, end, opcode), None
+        body = self._file.read(length)
+        return (offset, end, opcode), pool.submit(self._parse, opcode, body)
 
     def _parse(self, opcode: int, body: bytes) -> list[object]:
         stream = ReadDataStream(io.BytesIO(body))
