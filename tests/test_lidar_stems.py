@@ -100,3 +100,27 @@ def test_finds_stems_and_rejects_undergrowth() -> None:
     assert hits / near >= 0.95
     assert 1 - false / reported >= 0.97
     assert rejections["not_an_arc"] + rejections["not_a_column"] > 0
+
+
+def test_the_grid_components_are_those_of_every_linked_pair() -> None:
+    """link_components' grid (dense slices) labels as the union-find over every pair within
+    link_m does, on clouds dense to sparse and on chains just inside or outside the link."""
+    from scipy.spatial import cKDTree
+
+    from edge.perception.lidar_stems import _GRID_FROM_POINTS, connected_labels, link_components
+
+    rng = np.random.default_rng(8)
+    xyz, _ = scene(1)
+    clouds = [xyz[:, :2]]
+    for n, spread in ((2500, 0.3), (3000, 3.0), (2200, 40.0)):
+        clouds.append(rng.uniform(-spread, spread, (n, 2)) + rng.uniform(-300, 300, 2))
+    t = np.arange(2400)[:, None] * np.array([[np.cos(0.3), np.sin(0.3)]])
+    clouds += [t * 0.0799 + 7.0, t * 0.0801 - 3.0, t * 0.0799 * np.array([[1, -1]])]
+    link = LidarStemConfig().link_m
+    for xy in clouds:
+        assert len(xy) >= _GRID_FROM_POINTS
+        want = connected_labels(len(xy), cKDTree(xy).query_pairs(link, output_type="ndarray"))
+        got = link_components(xy, link)
+        assert got[0] == want[0] and np.array_equal(got[1], want[1])
+    assert link_components(clouds[-3], link)[0] == 1  # the chains: one piece, or all apart
+    assert link_components(clouds[-2], link)[0] == len(clouds[-2])

@@ -105,25 +105,30 @@ class GroundMap:
         if len(xyz) == 0:
             return
         c = self.config
-        ij = np.floor(xyz[:, :2] / c.cell_m).astype(np.int64)
-        key = _keys(ij[:, 0], ij[:, 1])
+        i = np.floor(xyz[:, 0] / c.cell_m).astype(np.int64)
+        j = np.floor(xyz[:, 1] / c.cell_m).astype(np.int64)
+        key, z = _keys(i, j), xyz[:, 2]
         # grouped by cell, heights ascending within a cell (which cell comes first and the order
         # of equal heights do not matter): a sort by height, then a stable radix sort by a
-        # compact cell index where the scan's cells fit 16 bits (else one lexsort)
-        i_lo, j_lo = ij.min(axis=0)
-        width = int(ij[:, 1].max() - j_lo) + 1
-        if (int(ij[:, 0].max() - i_lo) + 1) * width <= 1 << 16:
-            cell = ((ij[:, 0] - i_lo) * width + (ij[:, 1] - j_lo)).astype(np.uint16)
-            by_z = np.argsort(xyz[:, 2])
+        # compact cell index where the scan's cells fit 16 bits (else one lexsort); ``counts``
+        # the points of each cell in that order
+        i_lo, j_lo = int(i.min()), int(j.min())
+        width = int(j.max()) - j_lo + 1
+        if (int(i.max()) - i_lo + 1) * width <= 1 << 16:
+            cell = ((i - i_lo) * width + (j - j_lo)).astype(np.uint16)
+            by_z = np.argsort(z)
             order = by_z[np.argsort(cell[by_z], kind="stable")]
+            counts = np.bincount(cell)
+            counts = counts[counts > 0]
         else:
-            order = np.lexsort((xyz[:, 2], key))
-        key, z = key[order], xyz[order, 2]
-        starts = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-        counts = np.diff(np.append(starts, len(z)))
+            order = np.lexsort((z, key))
+            ordered = key[order]
+            counts = np.diff(np.flatnonzero(np.concatenate([[True], ordered[1:] != ordered[:-1],
+                                                            [True]])))
+        starts = np.cumsum(counts) - counts
         keep = counts >= c.min_points
-        picks = starts[keep] + (counts[keep] * c.quantile).astype(np.int64)
-        rows = self._rows(key[starts[keep]], create=True)  # unique: one sample per cell
+        picks = order[starts[keep] + (counts[keep] * c.quantile).astype(np.int64)]
+        rows = self._rows(key[order[starts[keep]]], create=True)  # unique: one sample per cell
         self._buf[rows, self._count[rows] % c.max_samples] = z[picks]
         self._count[rows] += 1
         self._dirty[rows] = True
@@ -172,19 +177,22 @@ class GroundMap:
         ni, nj = ci[:, None] + di, cj[:, None] + dj
         h = self._heights_of(self._rows(_keys(ni.ravel(), nj.ravel()), False)).reshape(ni.shape)
         ring = np.maximum(np.abs(di), np.abs(dj))
+        known = ~np.isnan(h)
+        # per cell: the smallest ring with data (s + 1: none), and the known cells up to it
+        radius = np.where(known, ring, s + 1).min(axis=1)
+        sel = known & (ring <= radius[:, None])
+        d = np.hypot((ni + 0.5) * c.cell_m - east[:, None], (nj + 0.5) * c.cell_m - north[:, None])
+        w = 1.0 / (d + 0.25 * c.cell_m)
+        wh = w * np.where(sel, h, 0.0)
         out = np.full(len(i), np.nan)
-        for k in np.flatnonzero(~np.isnan(h).all(axis=1)):
-            known = ~np.isnan(h[k])
-            for radius in range(s + 1):
-                sel = np.flatnonzero(known & (ring <= radius))
-                if len(sel):
-                    e, n = float(east[k]), float(north[k])
-                    d = np.array([np.hypot((a + 0.5) * c.cell_m - e, (b + 0.5) * c.cell_m - n)
-                                  for a, b in zip(ni[k, sel].tolist(), nj[k, sel].tolist(),
-                                                  strict=True)])
-                    w = 1.0 / (d + 0.25 * c.cell_m)
-                    out[k] = float(np.sum(w * h[k, sel]) / np.sum(w))
-                    break
+        count = sel.sum(axis=1)
+        # the sums over each cell's selected entries in their order, rows with as many entries
+        # at once (a row sum is np.sum of that row, so the result is the per-cell one's)
+        for n in np.unique(count[count > 0]).tolist():
+            rows = np.flatnonzero(count == n)
+            picked = sel[rows]
+            out[rows] = (np.sum(wh[rows][picked].reshape(-1, n), axis=1)
+                         / np.sum(w[rows][picked].reshape(-1, n), axis=1))
         return out
 
     def height(self, east: float, north: float) -> float | None:
@@ -224,16 +232,19 @@ class GroundMap:
             ci, cj, inverse = dense
         total = np.zeros(len(u))
         weight = np.zeros(len(u))
-        corners = ((0, 0, (1 - fu) * (1 - fv)), (1, 0, fu * (1 - fv)),
-                   (0, 1, (1 - fu) * fv), (1, 1, fu * fv))  # fmt: skip
-        for di, dj, w in corners:
-            values = self._heights_of(self._rows(_keys(ci + di, cj + dj), False))[inverse]
-            known = ~np.isnan(values)
-            total[known] += w[known] * values[known]
-            weight[known] += w[known]
+        gu, gv = 1 - fu, 1 - fv
+        offsets = ((0, 0), (1, 0), (0, 1), (1, 1))
+        corner_h = self._heights_of(self._rows(np.concatenate(
+            [_keys(ci + di, cj + dj) for di, dj in offsets]), False)).reshape(4, -1)
+        for values, w in zip(corner_h, (gu * gv, fu * gv, gu * fv, fu * fv), strict=True):
+            known = ~np.isnan(values)  # w >= 0
+            # per cell, then per point: an unknown corner adds exact zeros (total and weight
+            # start at +0.0 and never become -0.0, so x + 0.0 == x)
+            total += w * np.take(np.where(known, values, 0.0), inverse)
+            weight += w * np.take(known.astype(float), inverse)
         out = np.full(len(u), np.nan)
         good = weight > 1e-6
-        out[good] = total[good] / weight[good]
+        np.divide(total, weight, out=out, where=good)
         missing = np.flatnonzero(~good)
         if len(missing):  # no neighbouring cell: fall back to the wider search
             _, first_m, inv_m = np.unique(

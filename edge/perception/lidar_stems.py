@@ -87,22 +87,75 @@ def connected_labels(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
     for the undirected graph. Vectorised union-find (hooks to the lower root, then pointer
     jumping), without building a sparse matrix (whose checks cost more than the search here)."""
     parent = np.arange(n)
-    if len(pairs):
-        i, j = pairs[:, 0], pairs[:, 1]
-        while True:
-            pi, pj = parent[i], parent[j]
-            differ = pi != pj
-            if not differ.any():
-                break
-            np.minimum.at(parent, np.maximum(pi[differ], pj[differ]),
-                          np.minimum(pi[differ], pj[differ]))
+    pairs = np.asarray(pairs).reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]
+    while len(i):
+        pi, pj = parent[i], parent[j]
+        differ = pi != pj  # pairs already joined drop out
+        i, j, pi, pj = i[differ], j[differ], pi[differ], pj[differ]
+        if len(i):
+            np.minimum.at(parent, np.maximum(pi, pj), np.minimum(pi, pj))
             while True:
                 up = parent[parent]
                 if np.array_equal(up, parent):
                     break
                 parent = up
-    roots, labels = np.unique(parent, return_inverse=True)
-    return len(roots), labels
+    # every node points at its component's lowest node, a root (parent[k] == k): labels are
+    # the roots' ranks, as np.unique(parent, return_inverse=True) gives them, without a sort
+    rank = np.cumsum(parent == np.arange(n)) - 1
+    return int(rank[-1]) + 1 if n else 0, rank[parent]
+
+
+#: below this many points, listing every linked pair is cheaper than the grid of link_components
+_GRID_FROM_POINTS = 2000
+
+
+def link_components(xy: np.ndarray, link_m: float) -> tuple[int, np.ndarray]:
+    """Connected components of points (N, 2) (m) linked where at most ``link_m`` apart, as
+    ``connected_labels(N, cKDTree(xy).query_pairs(link_m))`` gives them (which it is, for fewer
+    than ``_GRID_FROM_POINTS`` points).
+
+    A dense slice (a stem near the sensor puts a hundred points within ``link_m`` of each)
+    would list millions of pairs; instead, on a grid of ``link_m / 3`` cells, points in one
+    cell or in 8-adjacent cells are less than 0.95 ``link_m`` apart, so such cells are joined
+    outright (into groups). Two groups can only be linked by points in cells 2-4 cells apart (5
+    or more are over 1.3 ``link_m`` apart): only the points of such border cells are paired."""
+    n = len(xy)
+    if n < _GRID_FROM_POINTS:
+        return connected_labels(n, cKDTree(xy).query_pairs(link_m, output_type="ndarray"))
+    size, reach = link_m / 3, 4  # cell (m); how far (cells) a link can reach
+    ci = np.floor(xy[:, 0] / size).astype(np.int64)
+    cj = np.floor(xy[:, 1] / size).astype(np.int64)
+    width = int(cj.max() - cj.min()) + 1 + 2 * reach  # no offset within reach aliases
+    cells, inverse = np.unique((ci - ci.min()) * width + (cj - cj.min()), return_inverse=True)
+
+    def present(offsets: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+        """(cell, other cell) index pairs at these (di, dj) offsets where both have points."""
+        target = (cells[:, None] + np.array([di * width + dj for di, dj in offsets])).ravel()
+        pos = np.minimum(np.searchsorted(cells, target), len(cells) - 1)
+        hit = np.flatnonzero(cells[pos] == target)
+        return hit // len(offsets), pos[hit]
+
+    half = [(di, dj) for di in range(reach + 1) for dj in range(-reach, reach + 1)
+            if (di, dj) > (0, 0)]  # one of each pair of opposite offsets
+    adjacent = [o for o in half if max(abs(o[0]), abs(o[1])) == 1]
+    _, group = connected_labels(len(cells), np.stack(present(adjacent), axis=1))
+    a, b = present([o for o in half if max(abs(o[0]), abs(o[1])) > 1])
+    apart = group[a] != group[b]
+    border = np.zeros(len(cells), bool)
+    border[a[apart]] = border[b[apart]] = True
+    at = np.flatnonzero(border[inverse])  # points in border cells
+    pairs = cKDTree(xy[at]).query_pairs(link_m, output_type="ndarray")
+    ga, gb = group[inverse[at[pairs[:, 0]]]], group[inverse[at[pairs[:, 1]]]]
+    joined = ga != gb
+    count, merged = connected_labels(int(group.max()) + 1,
+                                     np.stack([ga[joined], gb[joined]], axis=1))
+    component = merged[group[inverse]]
+    # renumbered by each component's lowest point, as connected_labels numbers them
+    _, lowest = np.unique(component, return_index=True)
+    rank = np.empty(count, np.int64)
+    rank[np.argsort(lowest)] = np.arange(count)
+    return count, rank[component]
 
 
 def find_stems(
@@ -121,15 +174,12 @@ def find_stems(
     band = band[horizontal_range <= c.max_range_m]
     if len(band) < c.min_points:
         return []
-    tree = cKDTree(xyz[band, :2])
-    pairs = tree.query_pairs(c.link_m, output_type="ndarray")
-    n_comp, labels = connected_labels(len(band), pairs)
+    n_comp, labels = link_components(xyz[band, :2], c.link_m)
     sizes = np.bincount(labels, minlength=n_comp)
     order = np.argsort(labels, kind="stable")
     starts = np.concatenate([[0], np.cumsum(sizes)])
-    column_tree = None
-    column_ok = (h >= c.column_low_m) & (h <= c.column_high_m)
-    column_idx = np.flatnonzero(column_ok)
+    column_idx = np.flatnonzero((h >= c.column_low_m) & (h <= c.column_high_m))
+    column_xy: tuple[np.ndarray, np.ndarray] | None = None
     found: list[StemCandidate] = []
     for comp in np.flatnonzero(sizes >= c.min_points):
         members = band[order[starts[comp] : starts[comp + 1]]]
@@ -138,16 +188,18 @@ def find_stems(
             rejections[reason] += 1
             continue
         cx, cy, r = reason
-        if column_tree is None:
-            column_tree = cKDTree(xyz[column_idx, :2])
-        near = column_idx[column_tree.query_ball_point([cx, cy], r + 0.15)]
+        if column_xy is None:
+            column_xy = xyz[column_idx, 0], xyz[column_idx, 1]
+        # the column's points within r + 15 cm of the centre (squared distances, as a k-d
+        # tree's ball query compares them; a handful of stems per window needs no tree)
+        reach = r + 0.15
+        near = column_idx[(column_xy[0] - cx) ** 2 + (column_xy[1] - cy) ** 2 <= reach * reach]
         column = _column_reason(xyz[near], h[near], cx, cy, r, c)
         if column is not None:
             rejections[column] += 1
             continue
-        found.append(
-            StemCandidate(cx, cy, r, float(np.nanmedian(ground_z[members])), np.sort(near))
-        )
+        # a band point's ground is known (np.median: np.nanmedian's value, without its NaN scan)
+        found.append(StemCandidate(cx, cy, r, float(np.median(ground_z[members])), np.sort(near)))
     rejections["small_cluster"] += int(np.sum(sizes < c.min_points))
     return found
 
@@ -189,8 +241,9 @@ def _check(
         if lean > c.max_lean_offset_m + c.lean_radius_ratio * r:
             return "not_vertical"
     # the centre must lie behind the visible surface, seen from the sensor
-    to_centre = np.array([cx, cy]) - sensors[:, :2].mean(axis=0)
-    to_points = centroid - sensors[:, :2].mean(axis=0)
+    sensor = sensors[:, :2].mean(axis=0)
+    to_centre = np.array([cx, cy]) - sensor
+    to_points = centroid - sensor
     if np.linalg.norm(to_centre) < np.linalg.norm(to_points):
         return "concave_arc"
     return cx, cy, r
