@@ -25,7 +25,7 @@ def _check_xy(xy: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64)
     if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 3:
         raise MeasureError(f"a circle needs an (N>=3, 2) array of points, got shape {xy.shape}")
-    if not np.all(np.isfinite(xy)):
+    if not np.isfinite(xy).all():
         raise MeasureError("circle fit input holds NaN or infinite coordinates")
     return xy
 

@@ -25,9 +25,10 @@ from edge.measure.algebraic import (
 from edge.measure.algebraic import _from_algebraic as _from_algebraic  # re-exported
 from edge.measure.algebraic import _generalised_fit as _generalised_fit  # re-exported
 from edge.measure.algebraic import _spread as _spread  # re-exported
+from edge.measure.arrays import median
 from edge.measure.errors import MeasureError
-from edge.measure.lm import _jacobian, _loss_weights, _residuals, _robust_lm
 from edge.measure.lm import _loss_rho as _loss_rho  # re-exported
+from edge.measure.lm import _loss_weights, _point_residuals_jacobian, _robust_lm
 from edge.measure.lm import _res_jac as _res_jac  # re-exported
 
 __all__ = [
@@ -60,12 +61,22 @@ def radial_point_sigmas(
     widens a silhouette by U(0, div/2) x range, counted as its rms in the across-ray term.
     """
     ray = xy - sensor_xy
-    rng = np.linalg.norm(ray, axis=1)
+    return _radial_sigmas(xy, ray, _row_norms(ray), centre, range_sigma_m, angle_sigma_rad,
+                          beam_divergence_rad, radius_m)
+
+
+def _row_norms(v: np.ndarray) -> np.ndarray:
+    """np.linalg.norm(v, axis=1) of an (N, 2) array (the same sums of squares)."""
+    vv = v * v
+    return np.sqrt(vv[:, 0] + vv[:, 1])
+
+
+def _radial_sigmas(xy, ray, rng, centre, range_sigma_m, angle_sigma_rad, beam_divergence_rad,
+                   radius_m):
+    """radial_point_sigmas with the rays (sensor -> point, (N, 2) m) and their lengths given."""
     normal = xy - centre
-    cosphi = np.abs((ray * normal).sum(axis=1)) / np.maximum(
-        rng * np.linalg.norm(normal, axis=1), 1e-12
-    )
-    cosphi = np.clip(cosphi, 0.0, 1.0)
+    cosphi = np.abs((ray * normal).sum(axis=1)) / np.maximum(rng * _row_norms(normal), 1e-12)
+    cosphi = np.minimum(cosphi, 1.0)  # >= 0 already
     ang2 = angle_sigma_rad**2 + (0.5 * beam_divergence_rad) ** 2 / 3
     sin2 = 1 - cosphi**2
     var = (range_sigma_m * cosphi) ** 2 + ang2 * rng**2 * sin2
@@ -145,15 +156,15 @@ def fit_geometric(
     if not ok or not np.all(np.isfinite(p)) or p[2] <= 0:
         raise MeasureError("geometric circle fit did not converge")
     n = len(xy)
-    rn = _residuals(p, *args)[:n]  # normalised residuals
+    rn, jw = _point_residuals_jacobian(p, *args)  # normalised residuals, Jacobian
     w = _loss_weights(loss, (rn / f_scale_sigmas) ** 2)
-    jw = _jacobian(p, *args)
-    jw[:n] *= np.sqrt(w)[:, None]
+    sqrt_w = np.sqrt(w)
+    jw[:n] *= sqrt_w[:, None]
     try:
         cov_nominal = np.linalg.inv(jw.T @ jw)
     except np.linalg.LinAlgError as exc:
         raise MeasureError("circle fit Jacobian is singular (degenerate point layout)") from exc
-    if not np.all(np.isfinite(cov_nominal)) or np.any(np.diag(cov_nominal) <= 0):
+    if not np.isfinite(cov_nominal).all() or (cov_nominal.diagonal() <= 0).any():
         raise MeasureError("circle fit covariance is not positive (ill-conditioned point layout)")
     dof = max(1.0, float(w.sum()) - 3.0)
     s2 = float((w * rn**2).sum() / dof)
@@ -161,12 +172,12 @@ def fit_geometric(
     cov_common = np.zeros((5, 5))
     if common_sigma is not None and groups is not None:
         grp = np.asarray(groups)
-        e = np.sqrt(w) * np.asarray(common_sigma, float) / sig
-        infl = (cov_nominal @ jw[:n].T) * (np.sqrt(w) * e)[None, :]  # (5, N) per-point influence
-        for g in np.unique(grp[grp >= 0]):
+        e = sqrt_w * np.asarray(common_sigma, float) / sig
+        infl = (cov_nominal @ jw[:n].T) * (sqrt_w * e)[None, :]  # (5, N) per-point influence
+        for g in sorted(set(grp[grp >= 0].tolist())):  # np.unique's order
             hg = infl[:, grp == g]
             tot = hg.sum(axis=1)
-            cov_common += np.outer(tot, tot) - hg @ hg.T
+            cov_common += tot[:, None] * tot[None, :] - hg @ hg.T  # np.outer(tot, tot) - ...
         vals, vecs = np.linalg.eigh(0.5 * (cov_common + cov_common.T))
         cov_common = (vecs * np.clip(vals, 0, None)) @ vecs.T
     return CircleFit(
@@ -185,7 +196,8 @@ def fit_geometric(
 
 def circle_residuals(fit: CircleFit, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
     """(N,) signed radial distances (m) of points (EN m, heights m) from a fitted leaning circle."""
-    d = xy - fit.centre - np.outer(np.asarray(z) - fit.z_ref, fit.params[3:5])
+    lean = fit.params[3:5]
+    d = xy - fit.params[:2] - (np.asarray(z) - fit.z_ref)[:, None] * lean  # np.outer(dz, lean)
     return np.hypot(d[:, 0], d[:, 1]) - fit.radius
 
 
@@ -223,9 +235,9 @@ def fit_robust(
     max_fits: geometric fits at most (refits while the inlier set changes)."""
     xy = _check_xy(xy)
     sensor_xy = np.asarray(sensor_xy, dtype=np.float64)
-    rng = np.linalg.norm(xy - sensor_xy, axis=1)
-    tol = inlier_sigmas * max(1e-3, float(np.median(np.hypot(range_sigma_m,
-                                                            angle_sigma_rad * rng))))
+    ray = xy - sensor_xy
+    rng = _row_norms(ray)
+    tol = inlier_sigmas * max(1e-3, median(np.hypot(range_sigma_m, angle_sigma_rad * rng)))
     if init is None:
         try:
             alg = fit_taubin(xy)
@@ -242,20 +254,22 @@ def fit_robust(
     off = np.zeros(len(xy)) if offsets is None else np.asarray(offsets, np.float64)
     extra2 = 0.0 if extra_sigma is None else np.asarray(extra_sigma, np.float64) ** 2
     keep = np.abs(np.hypot(xy[:, 0] - init[0], xy[:, 1] - init[1]) - init[2] - off) < tol
+    common = (None if extra_sigma is None else
+              np.broadcast_to(np.asarray(extra_sigma, float), (len(xy),)))
+    grp = None if groups is None else np.asarray(groups)
     fit = None
     for _ in range(max_fits):
-        sig = radial_point_sigmas(xy, sensor_xy, np.array(init[:2]), range_sigma_m,
-                                  angle_sigma_rad, beam_divergence_rad,
-                                  float(np.clip(init[2], 0.02, 1.0)))
+        sig = _radial_sigmas(xy, ray, rng, np.array(init[:2]), range_sigma_m, angle_sigma_rad,
+                             beam_divergence_rad, min(max(float(init[2]), 0.02), 1.0))
         sig = np.sqrt(sig**2 + extra2)
-        if keep.sum() < 5:
-            raise MeasureError(f"only {int(keep.sum())} inliers left for the circle fit")
+        n_keep = int(np.count_nonzero(keep))
+        if n_keep < 5:
+            raise MeasureError(f"only {n_keep} inliers left for the circle fit")
         fit = fit_geometric(xy[keep], z[keep], z_ref, init, sig[keep], loss=loss,
                             f_scale_sigmas=f_scale_sigmas, lean_prior_sigma=lean_prior_sigma,
                             offsets=off[keep],
-                            common_sigma=None if extra_sigma is None else
-                            np.broadcast_to(np.asarray(extra_sigma, float), (len(xy),))[keep],
-                            groups=None if groups is None else np.asarray(groups)[keep])
+                            common_sigma=None if common is None else common[keep],
+                            groups=None if grp is None else grp[keep])
         init = tuple(fit.params[:3])
         scale = max(1.0, fit.residual_rms_m / max(fit.nominal_rms_m, 1e-9))
         new_keep = np.abs(circle_residuals(fit, xy, z) - off) < inlier_sigmas * scale * sig

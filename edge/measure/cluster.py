@@ -4,7 +4,7 @@ cluster (drops saplings and undergrowth in front, mixed pixels and background be
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -22,10 +22,15 @@ def main_cluster(xy: np.ndarray, eps_m: float, k_neighbours: int = 12) -> np.nda
     if n == 0:
         return np.zeros(0, dtype=bool)
     k = min(k_neighbours, n)
-    dist, idx = cKDTree(xy).query(xy, k=k, distance_upper_bound=eps_m)
-    dist, idx = np.asarray(dist).reshape(n, k), np.asarray(idx).reshape(n, k)
-    ok = np.isfinite(dist)
-    rows = np.broadcast_to(np.arange(n)[:, None], (n, k))
-    graph = coo_matrix((np.ones(int(ok.sum())), (rows[ok], idx[ok])), shape=(n, n))
+    _, idx = cKDTree(xy).query(xy, k=k, distance_upper_bound=eps_m)
+    idx = np.asarray(idx).reshape(n, k)
+    ok = idx < n  # a missing neighbour (none within eps_m) has index n
+    # row i of the link graph holds point i's neighbours, in CSR form directly
+    indptr = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(ok.sum(axis=1), out=indptr[1:])
+    cols = idx[ok]
+    graph = csr_matrix((np.ones(len(cols)), cols, indptr), shape=(n, n))
+    # components are labelled in order of their lowest point index: the same whatever the order
+    # of the links
     _, labels = connected_components(graph, directed=False)
     return labels == np.bincount(labels).argmax()

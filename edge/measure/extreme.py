@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from edge.measure.arrays import median, norm
 from edge.measure.errors import MeasureError
 
 __all__ = [
@@ -132,13 +133,6 @@ def edge_offset_moments(
     return mean, np.sqrt(np.maximum(var, 0.0))
 
 
-def _median(x: np.ndarray) -> float:
-    """np.median of a small 1-D array without its per-call overhead."""
-    x = np.sort(x)
-    m = len(x) // 2
-    return float(0.5 * (x[m] + x[~m]))
-
-
 @dataclass(frozen=True)
 class ExtremeEstimate:
     """Extreme-points (silhouette) estimate of one stem section.
@@ -193,49 +187,54 @@ def extreme_points_diameter(
         if hi_i - lo_i < min_ring_points:
             continue
         sel = order[lo_i:hi_i]
-        s_k = sensor_xy[sel].mean(axis=0)
+        s_k = sensor_xy[sel].sum(axis=0) / len(sel)  # the ring's mean sensor position
         v = xy[sel] - s_k
         c_dir = centre_guess - s_k
-        c_dir = c_dir / max(np.linalg.norm(c_dir), 1e-9)
-        az = np.arctan2(c_dir[0] * v[:, 1] - c_dir[1] * v[:, 0], v @ c_dir)
+        c_dir = c_dir / max(norm(c_dir), 1e-9)
+        c0, c1 = c_dir.tolist()
+        az = np.arctan2(c0 * v[:, 1] - c1 * v[:, 0], v @ c_dir)
         az_sorted = np.sort(az)
-        step = _median(np.diff(az_sorted))
+        step = median(np.diff(az_sorted))
         # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
-        rng_all = np.linalg.norm(v, axis=1)
-        rng_edge = 0.5 * (rng_all[np.argmin(az)] + rng_all[np.argmax(az)])
-        w_ang = footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad) / max(
-            rng_edge, 1e-3)
-        half = 0.5 * (az_sorted[-1] - az_sorted[0] + step) - 0.5 * w_ang
+        vv = v * v
+        rng_all = np.sqrt(vv[:, 0] + vv[:, 1])
+        rng_edge = float(0.5 * (rng_all[az.argmin()] + rng_all[az.argmax()]))
+        w_ang = float(footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad)
+                      ) / max(rng_edge, 1e-3)
+        az_lo, az_hi = float(az_sorted[0]), float(az_sorted[-1])
+        half = 0.5 * (az_hi - az_lo + step) - 0.5 * w_ang
         if not (0 < half < 1.2):
             continue
-        bis = 0.5 * (az_sorted[-1] + az_sorted[0])
+        bis = 0.5 * (az_hi + az_lo)
         s = np.sin(half)
         # each point's range at angle a from the bisector gives the centre distance d:
         # rho = d (cos a - sqrt(sin^2 theta - sin^2 a)); the median over the central 70 % of the
         # silhouette is unbiased by range noise (a minimum range is not)
         a = az - bis
         central = np.abs(a) < 0.7 * half
-        if central.sum() < 2:
+        n_c = int(np.count_nonzero(central))
+        if n_c < 2:
             continue
-        rng = np.linalg.norm(v[central], axis=1)
+        rng = rng_all[central]
         ac = a[central]
         d_i = rng / (np.cos(ac) - np.sqrt(np.maximum(s**2 - np.sin(ac) ** 2, 0.0)))
-        d_k = _median(d_i)
+        d_k = median(d_i)
         rho_f = d_k * (1 - s)
         r = rho_f * s / (1 - s)
         if len(occ):
             vo = occ - s_k
-            az_o = np.arctan2(c_dir[0] * vo[:, 1] - c_dir[1] * vo[:, 0], vo @ c_dir)
-            front = np.linalg.norm(vo, axis=1) < rho_f - 3 * range_sigma_m
-            lo, hi = az_sorted[0], az_sorted[-1]
+            az_o = np.arctan2(c0 * vo[:, 1] - c1 * vo[:, 0], vo @ c_dir)
+            vvo = vo * vo  # np.linalg.norm(vo, axis=1), the same sums
+            front = np.sqrt(vvo[:, 0] + vvo[:, 1]) < rho_f - 3 * range_sigma_m
+            lo, hi = az_lo, az_hi
             near_edge = ((az_o > lo - 3 * step) & (az_o < lo + step)) | (
                 (az_o > hi - step) & (az_o < hi + 3 * step))
             if np.any(front & near_edge):
                 continue
         ca, sa = np.cos(bis), np.sin(bis)
-        u = np.array([c_dir[0] * ca - c_dir[1] * sa, c_dir[0] * sa + c_dir[1] * ca])
+        u = np.array([c0 * ca - c1 * sa, c0 * sa + c1 * ca])
         radii.append(r)
-        n_central.append(int(central.sum()))
+        n_central.append(n_c)
         centres.append(s_k + (rho_f + r) * u)
         steps.append(step)
         halves.append(half)
@@ -247,7 +246,7 @@ def extreme_points_diameter(
     # a ring cut by an occluder or by the end of the stem sees a narrower silhouette, never a
     # wider one: drop rings narrower than the median by more than two azimuth steps
     halves_a = np.array(halves)
-    full = halves_a >= np.median(halves_a) - 2 * np.median(steps) / 2
+    full = halves_a >= median(halves_a) - 2 * median(np.array(steps)) / 2
     radii, centres, steps, halves, fronts, dists, n_central, widen = (
         [v for v, ok in zip(lst, full, strict=True) if ok]
         for lst in (radii, centres, steps, halves, fronts, dists, n_central, widen)
@@ -256,7 +255,7 @@ def extreme_points_diameter(
     radii_a = np.array(radii)
     r = float(radii_a.mean())
     centre = np.mean(centres, axis=0)
-    step = float(np.median(steps))
+    step = median(np.array(steps))
     half = float(np.mean(halves))
     rho_f = float(np.mean(fronts))
     d = float(np.mean(dists))

@@ -70,7 +70,7 @@ def sector_occupancy(
 ) -> str | None:
     """Fails when fewer than min_sectors sectors of sector_deg (seen from centre) hold a point."""
     ang = np.degrees(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0])) % 360.0
-    occupied = np.unique((ang // sector_deg).astype(int)).size
+    occupied = len(set((ang // sector_deg).astype(int).tolist()))
     return "sector_occupancy" if occupied < min_sectors else None
 
 

@@ -8,6 +8,8 @@ scipy.optimize.least_squares' at q = (residual / f_scale)^2. Used by edge.measur
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from edge.measure.errors import MeasureError
@@ -19,14 +21,25 @@ def _residuals(p, xy, dz, sig, prior, offset):
 
 
 def _jacobian(p, xy, dz, sig, prior, offset):
-    d = xy - p[:2] - np.outer(dz, p[3:5])
-    dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    ux, uy = d[:, 0] / dist / sig, d[:, 1] / dist / sig
-    jac = np.zeros((len(xy) + 2, 5))
-    jac[: len(xy)] = np.column_stack([-ux, -uy, -1 / sig, -ux * dz, -uy * dz])
-    jac[len(xy), 3] = 1 / prior
-    jac[len(xy) + 1, 4] = 1 / prior
-    return jac
+    return _point_residuals_jacobian(p, xy, dz, sig, prior, offset)[1]
+
+
+def _point_residuals_jacobian(p, xy, dz, sig, prior, offset):
+    """(N,) normalised point residuals (_residuals without the prior terms) and the (N + 2, 5)
+    Jacobian (_jacobian) at p, sharing the offsets from the axis and their norm (hypot)."""
+    n = len(xy)
+    d = xy - p[:2] - dz[:, None] * p[3:5]  # np.outer(dz, lean)
+    h = np.hypot(d[:, 0], d[:, 1])
+    rn = (h - p[2] - offset) / sig
+    dist = np.maximum(h, 1e-12)
+    neg_u = -(d / dist[:, None] / sig[:, None])  # -(ux, uy)
+    jac = np.zeros((n + 2, 5))
+    jac[:n, :2] = neg_u
+    jac[:n, 2] = -1 / sig
+    jac[:n, 3:5] = neg_u * dz[:, None]
+    jac[n, 3] = 1 / prior
+    jac[n + 1, 4] = 1 / prior
+    return rn, jac
 
 
 def _loss_rho(loss: str, q: np.ndarray) -> np.ndarray:
@@ -45,22 +58,71 @@ def _loss_rho(loss: str, q: np.ndarray) -> np.ndarray:
 
 
 def _res_jac(p, xy, dz, sig, prior, offset):
-    """Normalised residuals (N + 2,) and their Jacobian (N + 2, 5) in one pass (_residuals and
-    _jacobian together)."""
-    n = len(xy)
-    dx = xy[:, 0] - p[0] - dz * p[3]
-    dy = xy[:, 1] - p[1] - dz * p[4]
-    dist = np.sqrt(dx * dx + dy * dy)
-    r = np.empty(n + 2)
-    r[:n] = (dist - p[2] - offset) / sig
-    r[n], r[n + 1] = p[3] / prior, p[4] / prior
-    inv = 1.0 / (np.maximum(dist, 1e-12) * sig)
-    ux, uy = dx * inv, dy * inv
-    jac = np.zeros((n + 2, 5))
-    jac[:n, 0], jac[:n, 1], jac[:n, 2] = -ux, -uy, -1.0 / sig
-    jac[:n, 3], jac[:n, 4] = -ux * dz, -uy * dz
-    jac[n, 3] = jac[n + 1, 4] = 1.0 / prior
-    return r, jac
+    """Normalised residuals (N + 2,) and their Jacobian (N + 2, 5) in one pass, as the solver
+    evaluates them (_residuals and _jacobian up to rounding: sqrt(dx^2 + dy^2) for hypot)."""
+    prob = _Problem(xy, dz, sig, prior, offset)
+    r, d, dist = prob.residuals(p)
+    return r, prob.jacobian(d, dist).copy()
+
+
+class _Problem:
+    """One leaning-circle fit's fixed data, laid out once for the solver's iterations.
+
+    residuals(p): r_i = (sqrt(dx_i^2 + dy_i^2) - r - offset_i) / sigma_i with (dx, dy) = xy_i -
+    (cx, cy) - dz_i (lean_x, lean_y), then the prior terms lean / prior; the coordinates are
+    held as two contiguous rows so both axes go through one numpy call. jacobian(): d r_i / d p
+    = -(ux, uy, 1 / sigma, ux dz, uy dz) with (ux, uy) = (dx, dy) / (dist sigma), and the prior
+    rows; written into one buffer whose constant parts (the radius column, the prior rows) are
+    set once. linearise(): the normal equations J^T W J and J^T W r from buffers too."""
+
+    def __init__(self, xy, dz, sig, prior, offset) -> None:
+        n = self.n = len(xy)
+        self.xy_rows = np.ascontiguousarray(np.asarray(xy, float).T)  # (2, N)
+        self.dz, self.sig, self.prior, self.offset = dz, sig, prior, offset
+        self.jac = np.zeros((n + 2, 5))
+        self.jac[:n, 2] = -1.0 / sig
+        self.jac[n, 3] = self.jac[n + 1, 4] = 1.0 / prior
+        self.w = np.ones(n + 2)  # IRLS weights; the prior terms' stay 1
+        self.jw = np.empty((n + 2, 5))
+
+    def residuals(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Normalised residuals (N + 2,) at p (a new array), with the (2, N) offsets from the
+        axis and their (N,) norms for jacobian()."""
+        n = self.n
+        d = self.xy_rows - p[:2, None] - p[3:5, None] * self.dz  # (2, N): dx, dy
+        dd = d * d
+        dist = np.sqrt(dd[0] + dd[1])
+        r = np.empty(n + 2)
+        np.divide(dist - p[2] - self.offset, self.sig, out=r[:n])
+        r[n], r[n + 1] = p[3] / self.prior, p[4] / self.prior
+        return r, d, dist
+
+    def jacobian(self, d: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """The (N + 2, 5) Jacobian from residuals()' offsets and norms: the problem's buffer,
+        overwritten by the next call."""
+        n = self.n
+        inv = 1.0 / (np.maximum(dist, 1e-12) * self.sig)
+        cols = self.jac.T  # (5, N + 2) view: the Jacobian's columns
+        np.negative(d * inv, out=cols[:2, :n])  # -ux, -uy
+        np.multiply(cols[:2, :n], self.dz, out=cols[3:5, :n])  # -ux dz, -uy dz
+        return self.jac
+
+    def linearise(self, r, d, dist, wq) -> tuple[np.ndarray, np.ndarray]:
+        """(J^T W J (5, 5), J^T W r (5,)) at residuals r (with residuals()' d, dist) and the
+        points' IRLS weights wq (N,)."""
+        jac = self.jacobian(d, dist)
+        self.w[: self.n] = wq
+        jw = np.multiply(jac, self.w[:, None], out=self.jw)
+        return jw.T @ jac, jw.T @ r
+
+
+def _rho_and_weights(loss: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rho(q), rho'(q)) of scipy's losses (_loss_rho, _loss_weights) at q = (residual /
+    f_scale)^2; soft_l1 shares its square root."""
+    if loss == "soft_l1":
+        s = np.sqrt(1 + q)
+        return 2 * (s - 1), 1 / s
+    return _loss_rho(loss, q), _loss_weights(loss, q)
 
 
 def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
@@ -69,25 +131,28 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
     minimiser as scipy's least_squares with that loss (its stationarity condition J^T W r = 0),
     without its per-call overhead (the fit runs several times per observation). Returns (x,
     converged)."""
-    n = len(args[0])
-    d2 = 1.0 / np.asarray(x_scale, float) ** 2
+    prob = _Problem(*args)
+    n = prob.n
+    x_scale = np.asarray(x_scale, float)
+    x_scale_list = x_scale.tolist()
+    diag_floor = 1e-12 * (1.0 / x_scale**2)
     f2 = f_scale**2
 
     def cost_of(r):
-        return 0.5 * (f2 * _loss_rho(loss, r[:n] ** 2 / f2).sum() + r[n] ** 2 + r[n + 1] ** 2)
+        """(cost, the points' IRLS weights rho'(q)) of residuals r."""
+        rho, wq = _rho_and_weights(loss, r[:n] ** 2 / f2)
+        return 0.5 * (f2 * np.add.reduce(rho) + r[n] ** 2 + r[n + 1] ** 2), wq  # rho.sum()
 
     x = np.asarray(x0, float).copy()
-    r, jac = _res_jac(x, *args)
-    cost = cost_of(r)
+    r, d, dist = prob.residuals(x)
+    cost, wq = cost_of(r)
     lam = 1e-3
     eye = np.eye(5)
-    w = np.ones(n + 2)
     for _ in range(max_iter):
-        w[:n] = _loss_weights(loss, r[:n] ** 2 / f2)
-        jw = jac * w[:, None]
-        a = jw.T @ jac
-        g = jw.T @ r
-        diag = np.maximum(np.diag(a), 1e-12 * d2)
+        # the Jacobian only at accepted points that are not the last (a rejected step or the
+        # converged point never uses it)
+        a, g = prob.linearise(r, d, dist, wq)
+        diag = np.maximum(a.diagonal(), diag_floor)
         while True:
             try:
                 dx = -np.linalg.solve(a + lam * diag * eye, g)
@@ -97,17 +162,18 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
                     return x, False
                 continue
             x_new = x + dx
-            r_new, jac_new = _res_jac(x_new, *args)
-            cost_new = cost_of(r_new)
-            if np.isfinite(cost_new) and cost_new <= cost:
+            r_new, d_new, dist_new = prob.residuals(x_new)
+            cost_new, wq_new = cost_of(r_new)
+            if math.isfinite(cost_new) and cost_new <= cost:
                 break
             lam *= 10
             if lam > 1e12:
-                return x, bool(np.all(np.isfinite(x)))
-        # scipy's default tolerances (xtol = ftol = 1e-8)
-        small = np.all(np.abs(dx) <= 1e-8 * (np.abs(x) + np.asarray(x_scale)))
-        done = small or cost - cost_new <= 1e-8 * max(cost, 1e-300)
-        x, r, jac, cost = x_new, r_new, jac_new, cost_new
+                return x, bool(np.isfinite(x).all())
+        # scipy's default tolerances (ftol = xtol = 1e-8)
+        done = cost - cost_new <= 1e-8 * max(cost, 1e-300) or all(
+            abs(step) <= 1e-8 * (abs(xi) + si)
+            for step, xi, si in zip(dx.tolist(), x.tolist(), x_scale_list, strict=True))
+        x, r, d, dist, cost, wq = x_new, r_new, d_new, dist_new, cost_new, wq_new
         lam = max(lam / 10, 1e-9)
         if done:
             return x, True

@@ -73,9 +73,8 @@ def reconcile_chi2(
     names, values, cov = _prepare(names, values, cov)
     keep = list(range(len(values)))
     rejected: list[str] = []
+    stat = _chi2(values[keep], cov[np.ix_(keep, keep)])  # of those in keep, kept up to date
     while len(keep) > 1:
-        sub = np.ix_(keep, keep)
-        stat = _chi2(values[keep], cov[sub])
         if stat <= chdtri(len(keep) - 1, alpha):
             break
         best = None
@@ -86,6 +85,7 @@ def reconcile_chi2(
                 best = (score, j)
         keep.remove(best[1])
         rejected.append(names[best[1]])
+        stat = best[0][0]  # the chi-square of the candidates left
     sub = np.ix_(keep, keep)
     value, sigma, w = _inverse_variance(values[keep], cov[sub])
     return Reconciled(
@@ -94,7 +94,7 @@ def reconcile_chi2(
         weights={names[i]: float(wi) for i, wi in zip(keep, w, strict=True)},
         used=tuple(names[i] for i in keep),
         rejected=tuple(rejected),
-        chi2=_chi2(values[keep], cov[sub]),
+        chi2=stat,
         dof=len(keep) - 1,
     )
 

@@ -13,6 +13,7 @@ import logging
 import numpy as np
 
 from edge.measure import uncertainty as unc
+from edge.measure.arrays import median
 from edge.measure.candidates import (
     circle_candidate,
     extreme_candidate,
@@ -157,13 +158,14 @@ def measure_stem(
     surf = band.mask  # all band points: edge samples enter with their offsets and sigmas
     bxy, bz = xy_all[surf], xyz[surf, 2]
     try:
-        fit = _fit(xy_all[surf], xyz[surf, 2], z_ref, sxy_all[surf], points, cfg,
+        fit = _fit(bxy, bz, z_ref, sxy_all[surf], points, cfg,
                    offsets=off_all[surf], extra=ext_all[surf],
                    groups=grp_all[surf])
     except MeasureError as exc:
         return Rejection("fit_failed", str(exc))
     tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
-    inl = np.abs(circle_residuals(fit, bxy, bz)) < tol
+    resid_all = circle_residuals(fit, xy_all, xyz[:, 2])
+    inl = np.abs(resid_all[surf]) < tol
     ixy = bxy[inl]
     arc = arc_degrees(ixy, fit.centre)
     for reason in (
@@ -179,7 +181,6 @@ def measure_stem(
 
     # --- neighbouring slices: agreement gate and the "slices" candidate ------------------------
     sl_range = (height >= cfg.slice_low_m) & (height < cfg.slice_high_m)
-    resid_all = circle_residuals(fit, xy_all, xyz[:, 2])
     near_fit = own & (np.abs(resid_all) < tol)
     stem_pts = sl_range & near_fit
     start = tuple(fit.params[:3])
@@ -190,9 +191,9 @@ def measure_stem(
         if m.sum() < cfg.min_slice_points:
             continue
         try:
+            # no groups: a slice's DBH sigma takes cov / cov_nominal only, never cov_common
             f = _fit(xy_all[m], xyz[m, 2], ground_z + sl.centre_m, sxy_all[m], points, cfg,
-                     init=start, offsets=off_all[m], extra=ext_all[m], groups=grp_all[m],
-                     max_fits=1)
+                     init=start, offsets=off_all[m], extra=ext_all[m], max_fits=1)
         except MeasureError:
             continue
         sl_dbh.append(200 * f.radius)
@@ -216,7 +217,9 @@ def measure_stem(
     ring_pts = near_fit.copy()
     ids, med_h = group_medians(rings, height)
     ok_ids = ids[(med_h >= cfg.slice_low_m) & (med_h < cfg.slice_high_m)]
-    ring_pts &= np.isin(rings, ok_ids)
+    ok_ring = np.zeros(int(rings.max()) + 1, dtype=bool)  # rings are labelled 0..K-1
+    ok_ring[ok_ids] = True
+    ring_pts &= ok_ring[rings]
     try:
         ext = extreme_points_diameter(
             xy_all[ring_pts], sxy_all[ring_pts], rings[ring_pts], fit.centre,
@@ -224,7 +227,7 @@ def measure_stem(
             beam_divergence_rad=cfg.beam_divergence_rad,
             beam_exit_width_m=cfg.beam_exit_width_m,
             occluder_xy=xy_all[in_range & ~own],
-            n_sweeps=len(np.unique(sweep[ring_pts])),
+            n_sweeps=len(set(sweep[ring_pts].tolist())),
         )
         candidates.append(extreme_candidate(ext))
     except MeasureError:
@@ -233,10 +236,11 @@ def measure_stem(
     # --- reconciliation ----------------------------------------------------------------------
     names = [c.name for c in candidates]
     dbh = np.array([c.dbh_cm for c in candidates])
-    ref = float(np.median(dbh))  # shape sigmas scale with the stem, not with a wild candidate
-    c_shape = ref**2 * (np.array([[
-        unc.shape_rel_cov(a.kind, b.kind, arc, cfg.shape_harmonic_rms) for b in candidates]
-        for a in candidates]) + np.diag([c.excess_rel**2 for c in candidates]))
+    ref = median(dbh)  # shape sigmas scale with the stem, not with a wild candidate
+    rel = {(ka, kb): unc.shape_rel_cov(ka, kb, arc, cfg.shape_harmonic_rms)
+           for ka in {c.kind for c in candidates} for kb in {c.kind for c in candidates}}
+    c_shape = ref**2 * (np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates])
+                        + np.diag([c.excess_rel**2 for c in candidates]))
     # noise: circle and slices use disjoint points; the extreme points share theirs and the
     # azimuth sampling with both, counted as fully correlated (conservative)
     s_noise = np.sqrt([c.var_lidar + c.var_fit + c.var_edge for c in candidates])
@@ -367,7 +371,7 @@ def measure_stem(
         range_m=range_m,
         based_on="+".join(rec.used),
         budget={s: float(np.sqrt(var[s])) for s in unc.STAGES},
-        position_budget={s: float(np.sqrt(max(np.trace(cov[s]), 0.0) / 2)) for s in unc.STAGES},
+        position_budget={s: float(np.sqrt(max(cov[s].trace(), 0.0) / 2)) for s in unc.STAGES},
         features=features,
         source=points.source,
     )
