@@ -4,7 +4,8 @@
   rotation (75 packets) per call;
 - fusion: seconds per tree-map update with 100 and with 10,000 trees in the map;
 - detector: the committed stem detector, FP32 and INT8, at 1 and 2 threads: median latency of
-  one 320x320 inference and of a whole ``detect`` on a 1280x800 frame (letterbox, NMS);
+  one inference on the input a 1280x800 frame gets (640x416 for the dynamic-input model) and of
+  a whole ``detect`` on that frame (letterbox, decoding, NMS);
 - replay: the real-time factor of the whole pipeline over a simulated recording with the camera
   path off and on, measurement cost per observation, and the peak resident memory.
 """
@@ -68,7 +69,7 @@ def bench_detector_figures(runs: int = 50) -> dict[str, Any] | None:
     and ``detect_ms`` (letterbox, inference, decoding and NMS of a 1280x800 frame)."""
     import numpy as np
 
-    from edge.perception.detector import MODELS_DIR, DetectorConfig, OnnxDetector, letterbox
+    from edge.perception.detector import MODELS_DIR, DetectorConfig, OnnxDetector
 
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 255, (800, 1280, 3), dtype=np.uint8)
@@ -79,10 +80,10 @@ def bench_detector_figures(runs: int = 50) -> dict[str, Any] | None:
             continue
         for threads in (1, 2):
             det = OnnxDetector(path, DetectorConfig(intra_threads=threads))
-            x, _ = letterbox(frame, det.layout.input_hw)
+            x, _ = det.letterbox(frame)
             feed = {det.layout.input_name: x.astype(det.layout.input_dtype)}
             out[f"{name}@{threads}t"] = {
-                "input_hw": list(det.layout.input_hw),
+                "input_hw": list(x.shape[2:]),
                 "infer_ms": _median_ms(lambda d=det, f=feed: d.session.run(None, f), runs),
                 "detect_ms": _median_ms(lambda d=det: d.detect(frame), runs // 2),
             }

@@ -234,6 +234,85 @@ def test_end2end_layout_is_decoded_without_nms(tmp_path):
     assert found[0].width_px == pytest.approx(16 * 150 / S, abs=0.01)
 
 
+def dynamic_model(stride: int = 8) -> onnx.ModelProto:
+    """The detect model of ``tiny_model`` with a dynamic input H x W (``yolo export
+    dynamic=True``): the cell centres come from the size of the pooled score map."""
+    inits = [
+        _const("ch_g", np.array([1], np.int64)), _const("ch_g_end", np.array([2], np.int64)),
+        _const("ch_r", np.array([0], np.int64)), _const("ch_r_end", np.array([1], np.int64)),
+        _const("axis1", np.array([1], np.int64)), _const("flat", np.array([1, 1, -1], np.int64)),
+        _const("i2", np.array(2, np.int64)), _const("i3", np.array(3, np.int64)),
+        _const("zero", np.array(0, np.int64)), _const("one", np.array(1, np.int64)),
+        _const("cell", np.array(float(CELL), np.float32)),
+        _const("half_cell", np.array(CELL / 2, np.float32)),
+        _const("side", np.array(16.0, np.float32)), _const("nil", np.array(0.0, np.float32)),
+        _const("ax0", np.array([0], np.int64)), _const("ax1", np.array([1], np.int64)),
+    ]
+    nodes = [
+        helper.make_node("Slice", ["images", "ch_g", "ch_g_end", "axis1"], ["g"]),
+        helper.make_node("Slice", ["images", "ch_r", "ch_r_end", "axis1"], ["r"]),
+        helper.make_node("AveragePool", ["g"], ["g_cell"], kernel_shape=[CELL, CELL],
+                         strides=[CELL, CELL]),
+        helper.make_node("AveragePool", ["r"], ["r_cell"], kernel_shape=[CELL, CELL],
+                         strides=[CELL, CELL]),
+        helper.make_node("Shape", ["g_cell"], ["shp"]),
+        helper.make_node("Gather", ["shp", "i2"], ["gh"]),
+        helper.make_node("Gather", ["shp", "i3"], ["gw"]),
+        helper.make_node("Range", ["zero", "gh", "one"], ["ys_i"]),
+        helper.make_node("Range", ["zero", "gw", "one"], ["xs_i"]),
+        helper.make_node("Cast", ["ys_i"], ["ys_f"], to=TensorProto.FLOAT),
+        helper.make_node("Cast", ["xs_i"], ["xs_f"], to=TensorProto.FLOAT),
+        helper.make_node("Mul", ["ys_f", "cell"], ["ys_s"]),
+        helper.make_node("Mul", ["xs_f", "cell"], ["xs_s"]),
+        helper.make_node("Add", ["ys_s", "half_cell"], ["ys"]),
+        helper.make_node("Add", ["xs_s", "half_cell"], ["xs"]),
+        helper.make_node("Unsqueeze", ["ys", "ax1"], ["ys_col"]),       # (gh, 1)
+        helper.make_node("Unsqueeze", ["xs", "ax0"], ["xs_row"]),       # (1, gw)
+        helper.make_node("Add", ["ys_col", "xs_row"], ["sum"]),          # (gh, gw)
+        helper.make_node("Mul", ["sum", "nil"], ["zeros"]),
+        helper.make_node("Add", ["zeros", "xs_row"], ["cx2"]),
+        helper.make_node("Add", ["zeros", "ys_col"], ["cy2"]),
+        helper.make_node("Add", ["zeros", "side"], ["wh2"]),
+        helper.make_node("Reshape", ["cx2", "flat"], ["cx"]),
+        helper.make_node("Reshape", ["cy2", "flat"], ["cy"]),
+        helper.make_node("Reshape", ["wh2", "flat"], ["wh"]),
+        helper.make_node("Reshape", ["g_cell", "flat"], ["score_stem"]),
+        helper.make_node("Reshape", ["r_cell", "flat"], ["score_rock"]),
+        helper.make_node("Concat", ["cx", "cy", "wh", "wh", "score_stem", "score_rock"],
+                         ["output0"], axis=1),
+    ]
+    graph = helper.make_graph(
+        nodes, "tiny_dynamic",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, "height", "width"])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 6, "anchors"])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for k, v in {"task": "detect", "stride": str(stride), "batch": "1", "imgsz": f"[{S}, {S}]",
+                 "names": "{0: 'stem', 1: 'rock'}"}.items():
+        model.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(model)
+    return model
+
+
+def test_dynamic_input_model_gets_the_rect_letterbox(models, tmp_path):
+    p = tmp_path / "dynamic.onnx"
+    onnx.save(dynamic_model(stride=8), str(p))
+    cfg = DetectorConfig(score_threshold=0.5, iou_threshold=0.3)
+    det, square = OnnxDetector(p, cfg), OnnxDetector(models["det"], cfg)
+    assert det.layout.dynamic_hw and not square.layout.dynamic_hw
+    img, green, red = scene_image()
+    x, lb = det.letterbox(img)
+    # 150 x 100 at 64 across: 64 x 43 of content, padded to the next multiple of 8 only
+    assert x.shape == (1, 3, 48, 64) and lb.input_hw == (48, 64)
+    found = {d.label: d for d in det.detect(img)}
+    ref = {d.label: d for d in square.detect(img)}
+    assert sorted(found) == ["rock", "stem"]
+    tol = CELL * 150 / S          # one cell in original pixels: the grids differ by the padding
+    assert _near(found["stem"].box_xyxy, green, tol) and _near(found["rock"].box_xyxy, red, tol)
+    for label in ref:
+        assert found[label].width_px == pytest.approx(ref[label].width_px, abs=0.01)
+
+
 def test_non_ultralytics_output_is_rejected(tmp_path):
     graph = helper.make_graph(
         [helper.make_node("Identity", ["images"], ["y"])], "id",
@@ -278,14 +357,18 @@ def test_nms_keeps_overlapping_boxes_of_different_classes():
     assert sorted(nms(boxes, scores, 0.5, np.array([0, 1, 0]))) == [0, 1]
 
 
+@pytest.mark.parametrize("stride", [None, 32])
 @pytest.mark.parametrize("hw", [(800, 1280), (480, 640), (1280, 720), (64, 64)])
-def test_letterbox_maps_pixels_as_the_decoder_inverts(hw):
+def test_letterbox_maps_pixels_as_the_decoder_inverts(hw, stride):
     h, w = hw
     img = np.zeros((h, w, 3), np.uint8)
     u, v = int(w * 0.3), int(h * 0.7)
     img[v, u] = (0, 0, 255)                         # one red pixel (BGR)
-    x, lb = letterbox(img, (320, 320))
-    assert x.shape == (1, 3, 320, 320) and x.dtype == np.float32
+    x, lb = letterbox(img, (320, 320), stride)
+    # rect (a dynamic-input model): padded only to the next multiple of the stride
+    expect = {None: (320, 320), 32: {(800, 1280): (224, 320), (480, 640): (256, 320),
+                                     (1280, 720): (320, 192), (64, 64): (320, 320)}[hw]}[stride]
+    assert x.shape == (1, 3, *expect) and lb.input_hw == expect and x.dtype == np.float32
     # padding is grey 114 and the content keeps its aspect
     assert x[0, :, 0, 0] == pytest.approx([114 / 255] * 3) or lb.pad_x == 0 == lb.pad_y
     r = x[0, 0] - x[0, 2]                           # red minus blue in RGB order

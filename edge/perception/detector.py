@@ -4,7 +4,10 @@
 (the committed ``models/stem_detector*.onnx`` are in that layout too):
 
 - input ``1 x 3 x H x W`` float (RGB, 0..1, letterboxed: aspect kept, centred, grey 114 padding);
-  H x W from the ``imgsz`` metadata, else the input's static shape;
+  H x W from the ``imgsz`` metadata, else the input's static shape; a model whose input H and W
+  are dynamic (``yolo export dynamic=True``) gets the "rect" letterbox instead, padded only to
+  the next multiple of its ``stride`` (a 16:10 frame at imgsz 640: 640 x 416, 35 % fewer pixels
+  than 640 x 640), as ultralytics feeds such models;
 - detect: one output ``1 x (4 + nc) x N``: (cx, cy, w, h) in input pixels, then nc class scores
   (already after the sigmoid);
 - segment: that output carries ``nm`` mask coefficients after the scores,
@@ -74,6 +77,7 @@ class ModelLayout:
     names: dict[int, str]
     task: str                 # "detect" | "segment"
     end2end: bool
+    dynamic_hw: bool          # input H and W are dynamic: rect letterbox (padded to ``stride``)
     det_output: int           # index of the detection output
     proto_output: int | None  # index of the prototypes (segment)
     n_masks: int              # nm: mask coefficients per box (0 for detect)
@@ -82,20 +86,26 @@ class ModelLayout:
 
 @dataclass(frozen=True)
 class Letterbox:
-    """Scale and padding that map original pixels to input pixels: u_in = u * scale + pad_x."""
+    """Scale and padding that map original pixels to input pixels: u_in = u * scale + pad_x;
+    ``input_hw`` the input's (H, W) px."""
 
     scale: float
     pad_x: float
     pad_y: float
+    input_hw: tuple[int, int]
 
 
-def letterbox(image_bgr: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, Letterbox]:
+def letterbox(image_bgr: np.ndarray, hw: tuple[int, int], stride: int | None = None
+              ) -> tuple[np.ndarray, Letterbox]:
     """(1 x 3 x H x W float32 RGB 0..1 tensor, its Letterbox) of an H0 x W0 x 3 uint8 BGR image,
-    as ultralytics letterboxes (aspect kept, centred, grey 114). Shrinking is area-averaged."""
+    as ultralytics letterboxes (aspect kept, centred, grey 114) into ``hw``; with ``stride``
+    (rect), padded only to the next multiple of it. Shrinking is area-averaged."""
     h0, w0 = image_bgr.shape[:2]
     h, w = hw
     r = min(h / h0, w / w0)
     nw, nh = round(w0 * r), round(h0 * r)
+    if stride:
+        h, w = min(h, -(-nh // stride) * stride), min(w, -(-nw // stride) * stride)
     small = image_bgr
     if (nw, nh) != (w0, h0):    # resize in BGR (channel order does not matter), flip after
         method = Image.Resampling.BOX if r < 1 else Image.Resampling.BILINEAR
@@ -103,10 +113,10 @@ def letterbox(image_bgr: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, L
             (nw, nh), method, reducing_gap=2.0 if r < 0.5 else None))
     dw, dh = (w - nw) / 2, (h - nh) / 2
     top, left = round(dh - 0.1), round(dw - 0.1)
-    canvas = np.full((h, w, 3), PAD_VALUE, np.uint8)
-    canvas[top:top + nh, left:left + nw] = small[..., ::-1]
-    x = canvas.transpose(2, 0, 1)[None].astype(np.float32) * np.float32(1.0 / 255.0)
-    return x, Letterbox(r, float(left), float(top))
+    x = np.full((1, 3, h, w), PAD_VALUE, np.float32)  # planar RGB, written in one pass each
+    x[0, :, top:top + nh, left:left + nw] = small.transpose(2, 0, 1)[::-1]
+    x *= np.float32(1.0 / 255.0)
+    return x, Letterbox(r, float(left), float(top), (h, w))
 
 
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -193,8 +203,9 @@ def inspect_model(session, path: Path | str = "model") -> ModelLayout:
         nm = int(nm_dim)
     end2end = bool(meta.get("end2end", False))
     stride = meta.get("stride", 32)
+    dynamic = not all(isinstance(d, int) for d in inp.shape[2:])
     return ModelLayout(inp.name, hw, dtype, names, "segment" if proto else "detect", end2end,
-                       det[0], proto[0] if proto else None, nm,
+                       dynamic, det[0], proto[0] if proto else None, nm,
                        int(stride) if isinstance(stride, int) else 32)
 
 
@@ -233,9 +244,14 @@ class OnnxDetector:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise InputError(f"detector input must be H x W x 3 uint8 BGR, got "
                              f"{image_bgr.dtype} {image_bgr.shape}")
-        x, lb = letterbox(image_bgr, self.layout.input_hw)
+        x, lb = self.letterbox(image_bgr)
         outs = self.session.run(None, {self.layout.input_name: x.astype(self.layout.input_dtype)})
         return [np.asarray(o, np.float32) for o in outs], lb
+
+    def letterbox(self, image_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
+        """The model's input tensor for one BGR image (square, or rect for a dynamic input)."""
+        lay = self.layout
+        return letterbox(image_bgr, lay.input_hw, lay.stride if lay.dynamic_hw else None)
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Stem detections in pixels of ``image`` (H x W x 3 uint8 BGR), best score first."""
@@ -299,7 +315,7 @@ class OnnxDetector:
 
         nm, mh, mw = protos.shape
         logits = (coefs.astype(np.float32) @ protos.reshape(nm, -1)).reshape(-1, mh, mw)
-        ih, iw = self.layout.input_hw
+        ih, iw = lb.input_hw
         sy, sx = mh / ih, mw / iw
         h0, w0 = image_hw
         out = []

@@ -109,8 +109,9 @@ def decode_tail(model) -> list[str]:
 class _Frames:
     """onnxruntime CalibrationDataReader over letterboxed frames."""
 
-    def __init__(self, input_name: str, hw: tuple[int, int], frames: Sequence[np.ndarray]):
-        self._it = iter([{input_name: letterbox(f, hw)[0]} for f in frames])
+    def __init__(self, input_name: str, hw: tuple[int, int], frames: Sequence[np.ndarray],
+                 stride: int | None = None):
+        self._it = iter([{input_name: letterbox(f, hw, stride)[0]} for f in frames])
 
     def get_next(self):
         return next(self._it, None)
@@ -164,7 +165,8 @@ def quantize_model(model_in: str | Path, model_out: str | Path,
             pass
 
         quantize_static(
-            str(pre), str(model_out), Reader(layout.input_name, layout.input_hw, frames),
+            str(pre), str(model_out), Reader(layout.input_name, layout.input_hw, frames,
+                                    layout.stride if layout.dynamic_hw else None),
             quant_format=QuantFormat.QDQ, per_channel=True,
             activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
             calibrate_method=CalibrationMethod.MinMax, nodes_to_exclude=exclude,

@@ -91,7 +91,10 @@ def accuracy(det: OnnxDetector, frames, scale: float | None = None) -> dict[str,
 
 def latency(path: Path, threads: int, runs: int, frame: np.ndarray) -> dict[str, float]:
     det = OnnxDetector(path, DetectorConfig(intra_threads=threads, score_threshold=0.25))
-    x = np.random.default_rng(0).random((1, 3, *det.layout.input_hw), dtype=np.float32)
+    # the input the pipeline feeds for this frame (640 x 640, or 416 x 640 rect for a
+    # dynamic-input model)
+    shape = det.letterbox(frame)[0].shape
+    x = np.random.default_rng(0).random(shape, dtype=np.float32)
     name = det.layout.input_name
     for _ in range(10):
         det.session.run(None, {name: x})
@@ -107,7 +110,8 @@ def latency(path: Path, threads: int, runs: int, frame: np.ndarray) -> dict[str,
         det.detect(frame)
         full.append(time.perf_counter() - t)
         full_cpu.append(time.process_time() - c)
-    return {"session_ms_median": float(np.median(ts) * 1e3),
+    return {"input_hw": list(shape[2:]),
+            "session_ms_median": float(np.median(ts) * 1e3),
             "session_ms_p10": float(np.percentile(ts, 10) * 1e3),
             "session_ms_min": float(np.min(ts) * 1e3),
             "session_cpu_ms_median": float(np.median(cpu) * 1e3),

@@ -2,7 +2,8 @@
 
 Output ``output0``: 1 x 5 x N (cx, cy, w, h in input pixels, then the sigmoid ``stem`` score;
 anchors P3, P4, P5 row-major: N = 8400 at ``--imgsz 640``, 2100 at 320); input ``images``
-1 x 3 x imgsz x imgsz RGB 0..1 (the network is fully convolutional: any multiple of 32).
+1 x 3 x imgsz x imgsz RGB 0..1 (the network is fully convolutional: any multiple of 32), or
+1 x 3 x H x W with ``--dynamic`` (N follows: 5460 at 416 x 640).
 Metadata as ultralytics writes it: names, imgsz, stride, task, batch, channels.
 BatchNorm is folded into the convolutions before export.
 
@@ -67,16 +68,22 @@ def metadata(imgsz: int = IMGSZ) -> dict[str, str]:
     }
 
 
-def export(weights: Path, out: Path, imgsz: int = IMGSZ) -> None:
+def export(weights: Path, out: Path, imgsz: int = IMGSZ, dynamic: bool = False) -> None:
+    """``dynamic``: input H and W (and N) are dynamic, as ``yolo export dynamic=True`` writes
+    them; the runtime then letterboxes "rect" (padded to a multiple of 32 only), ``imgsz``
+    being the largest side."""
     import onnx
 
     net = StemNet()
     net.load_state_dict(torch.load(weights, map_location="cpu"))
     net.eval()
-    model = ExportModel(fuse(net), imgsz).eval()
+    model = ExportModel(fuse(net), None if dynamic else imgsz).eval()
     x = torch.zeros(1, 3, imgsz, imgsz)
+    axes = ({"images": {2: "height", 3: "width"}, "output0": {2: "anchors"}} if dynamic
+            else None)
     torch.onnx.export(model, (x,), str(out), input_names=["images"], output_names=["output0"],
-                      opset_version=17, dynamo=False, do_constant_folding=True)
+                      opset_version=17, dynamo=False, do_constant_folding=True,
+                      dynamic_axes=axes)
     m = onnx.load(str(out))
     del m.metadata_props[:]
     for k, v in metadata(imgsz).items():
@@ -90,10 +97,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--weights", type=Path, required=True)
     ap.add_argument("--out", type=Path, default=Path("models/stem_detector.onnx"))
     ap.add_argument("--imgsz", type=int, default=IMGSZ, help="square input size, px")
+    ap.add_argument("--dynamic", action="store_true",
+                    help="dynamic input H x W (rect letterbox at run time; imgsz = largest side)")
     args = ap.parse_args(argv)
     if args.imgsz % 32:
         ap.error("--imgsz must be a multiple of 32 (the largest stride)")
-    export(args.weights, args.out, args.imgsz)
+    export(args.weights, args.out, args.imgsz, args.dynamic)
     print(f"wrote {args.out} ({args.out.stat().st_size / 1e6:.2f} MB)")
 
 

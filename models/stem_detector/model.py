@@ -111,20 +111,39 @@ def decode_xyxy(raw: torch.Tensor, pts: torch.Tensor, strides: torch.Tensor) -> 
 
 
 class ExportModel(nn.Module):
-    """StemNet with the ultralytics detect output: (1, 4 + nc, N), cx cy w h px, sigmoid scores."""
+    """StemNet with the ultralytics detect output: (1, 4 + nc, N), cx cy w h px, sigmoid scores.
 
-    def __init__(self, net: StemNet, imgsz: int) -> None:
+    ``imgsz`` None: the cell centres are computed in the graph from each level's size, so the
+    exported model takes any input H x W (multiples of 32; ``export --dynamic``); else they are
+    constants for a square ``imgsz`` input."""
+
+    def __init__(self, net: StemNet, imgsz: int | None) -> None:
         super().__init__()
         self.net = net
-        pts, strides = anchors(imgsz)
-        self.register_buffer("pts", pts.T.unsqueeze(0))          # (1, 2, N)
-        self.register_buffer("strides", strides.view(1, 1, -1))  # (1, 1, N)
+        self.fixed = imgsz is not None
+        if imgsz is not None:
+            pts, strides = anchors(imgsz)
+            self.register_buffer("pts", pts.T.unsqueeze(0))          # (1, 2, N)
+            self.register_buffer("strides", strides.view(1, 1, -1))  # (1, 1, N)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        o = torch.cat([v.flatten(2) for v in self.net.levels(x)], 2)   # (B, 4 + nc, N)
+        levels = self.net.levels(x)
+        o = torch.cat([v.flatten(2) for v in levels], 2)   # (B, 4 + nc, N)
+        if self.fixed:
+            pts, strides = self.pts, self.strides
+        else:
+            cells, steps = [], []
+            for v, s in zip(levels, STRIDES, strict=True):
+                ys = torch.arange(v.shape[2], dtype=torch.float32)
+                xs = torch.arange(v.shape[3], dtype=torch.float32)
+                gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+                c = torch.stack([gx, gy], 0).reshape(2, -1) * s + s / 2
+                cells.append(c)
+                steps.append(torch.full_like(c[:1], float(s)))
+            pts, strides = torch.cat(cells, 1).unsqueeze(0), torch.cat(steps, 1).unsqueeze(0)
         raw, logits = o[:, :4], o[:, 4:]
-        d = torch.exp(raw) * self.strides
+        d = torch.exp(raw) * strides
         lt, rb = d[:, :2], d[:, 2:]
-        xy = self.pts + (rb - lt) / 2
+        xy = pts + (rb - lt) / 2
         wh = lt + rb
         return torch.cat([xy, wh, torch.sigmoid(logits)], 1)
