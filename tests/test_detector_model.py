@@ -52,9 +52,14 @@ def test_committed_models_exist_small_and_in_ultralytics_layout():
         assert p.is_file() and p.stat().st_size <= 10 * 1024 * 1024
         det = OnnxDetector(p)
         assert det.layout.task == "detect" and det.layout.input_hw == (640, 640)
-        assert det.names == {0: "stem"}
-        out = det.session.get_outputs()[0]
-        assert out.shape == [1, 5, 8400]      # P3 80x80 + P4 40x40 + P5 20x20
+        assert det.layout.dynamic_hw and det.names == {0: "stem"}
+        # a dynamic input: a 1280 x 800 frame runs at 640 x 416 (rect), a square one at 640
+        x, _ = det.letterbox(np.zeros((800, 1280, 3), np.uint8))
+        assert x.shape == (1, 3, 416, 640)
+        for hw, n in (((416, 640), 52 * 80 + 26 * 40 + 13 * 20), ((640, 640), 8400)):
+            out = det.session.run(None, {det.layout.input_name: np.zeros((1, 3, *hw),
+                                                                         np.float32)})[0]
+            assert out.shape == (1, 5, n)     # cells of P3 + P4 + P5, row-major
 
 
 def test_edge_detect_finds_the_near_stems_of_a_simulated_jpeg(frame):
