@@ -12,7 +12,7 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from drivers.xsens import (
@@ -160,11 +160,34 @@ def test_framer_recovers_every_frame_among_garbage(
     assert _accounted(framer, frames) == len(data)
 
 
+# the protocol's limit, met by earlier runs: a false frame inside a corrupted one's payload
+# (at a 0xFA 0xFF it holds), and one at the corrupted frame's own preamble (a flipped length)
+_FALSE_INSIDE = [
+    b'\xfa\xff6\x05\x10 \x02y"\xf9',
+    b'\xfa\xff6\x19\x10 \x02y"\x10 \x02y"\x10\x10\x0c\x17\xe7j3\x07\xc7\x01\x19\x0f6\x1e\x07\xff',
+    b'\xfa\xff6\x1e\x10 \x02y"\x10 \x02y"\x10 \x02y"\x10\x10\x0c\x17\xe7j3\x07\xc7\x01\x19\x0f6'
+    b'\x1e\x07-',
+    b"\xfa\xff6J\x10 \x02\xe5\xf2 5\x0c%\x9c\xd6e\xeb\x17\xca\xfd\xec\t\x06#\x804\x10=C\xfa\xff?6F"
+    b"\xb8\xbe\t\xf6\xe4\xbf~\x17/\x80; ?\xe6\xc7D\\'\xba\xea\xbf\xe1\xdb\xa4'\r%\xbc\xbf\xe5V\xb3"
+    b"\x840\x80\x00?\xea\x98&\x00G\x1d6\x98",
+    b'\xfa\xff6\x0f\x10\x10\x0c\x0e\x8a\xbci\x07\xc4\n\x10\x07\x0b+\x07\xaa',
+]
+_FALSE_AT_START = [
+    b'\xfa\xff6l\xc0#\x18\xc0\x8a\xac\xf5v\xa7\x0e\xdc\xc0~FL\xd9c\xc7\n@\x80r\x0ex$\x12\xe2\x80"'
+    b'\x12>\xe40\xb0\x01\x83\x0c\xdc\xce\xe2\x00+\xef\xb7\xca\x0b\xfe\x81 \x15\x10\xff\xfa\xda'
+    b'\xaf\x00\x0b\xfbl\xff\xfdfm\xff\xf2\xa0\x1d \x15\x10\xff\xfa\xda\xaf\x00\x0b\xfbl\xff\xfdfm'
+    b'\xff\xf2\xa0\x1d\xe0 \x04\xf4\x1c\xc5~@ \x0c\xc48\xad;\xc3\xad\x8cCD^Z/Q',
+    b'\xfa\xff6\x05\x10 \x02y"\xf9',
+]
+
+
 @given(
     picks=st.lists(FRAME, min_size=2, max_size=5),
     position=st.integers(min_value=0),
     bit=st.integers(0, 7),
 )
+@example(picks=_FALSE_INSIDE, position=148, bit=3)
+@example(picks=_FALSE_AT_START, position=3, bit=3)
 @fuzz(2000)
 def test_framer_one_bit_flip_costs_at_most_its_frame(
     picks: list[bytes], position: int, bit: int
@@ -178,16 +201,17 @@ def test_framer_one_bit_flip_costs_at_most_its_frame(
     frames = _feed_all(framer, bytes(data), [])
     # A flipped bit always breaks the owner's 8-bit checksum (or its preamble, bus id or length),
     # so the owner is dropped and every other frame comes through. The protocol's limit: a false
-    # frame starting inside the owner's bytes (its payload holds 0xFA 0xFF) passes the bus id
-    # and the checksum by chance (1 in 256) and may swallow the start of the frames after it.
+    # frame starting inside the owner's bytes (at its own preamble with a flipped length, or at a
+    # 0xFA 0xFF in its payload) passes the checksum by chance (1 in 256) and may swallow the
+    # start of the frames after it.
     ends = [*starts, len(data)]
     spans = list(zip([0, *starts], ends, strict=True))
     false = [f for f in frames if f not in picks]
     lost_until = spans[owner][1]
     if false:
         assert len(false) == 1
-        at = bytes(data).find(false[0], spans[owner][0] + 1)
-        assert spans[owner][0] < at < spans[owner][1]
+        at = bytes(data).find(false[0], spans[owner][0])
+        assert spans[owner][0] <= at < spans[owner][1]
         lost_until = at + len(false[0])
     kept = [p for k, p in enumerate(picks)
             if k != owner and not (k > owner and spans[k][0] < lost_until)]
