@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from edge.measure import arrays
-from edge.measure.lm import _jacobian, _res_jac, _residuals
+from edge.measure.lm import _point_residuals_jacobian, _Problem
 
 RNG = np.random.default_rng(7)
 
@@ -35,7 +35,20 @@ def test_the_solvers_residuals_and_jacobian_are_the_exact_ones_up_to_rounding() 
     sig = RNG.uniform(0.005, 0.02, n)
     off = RNG.uniform(0, 0.003, n)
     p = np.array([3.01, 0.99, 0.15, 0.02, -0.03])
-    r, jac = _res_jac(p, xy, dz, sig, 0.1, off)
-    assert np.allclose(r, _residuals(p, xy, dz, sig, 0.1, off), rtol=1e-12, atol=1e-12)
-    assert np.allclose(jac, _jacobian(p, xy, dz, sig, 0.1, off), rtol=1e-12, atol=1e-12)
-    assert jac.flags.c_contiguous and jac.shape == (n + 2, 5)
+    prior = 0.1
+    # the model written out: radial distance from the leaning axis, and its derivatives
+    d = xy - p[:2] - np.outer(dz, p[3:5])
+    h = np.hypot(d[:, 0], d[:, 1])
+    r_ref = np.concatenate([(h - p[2] - off) / sig, p[3:5] / prior])
+    u = d / h[:, None] / sig[:, None]
+    jac_ref = np.zeros((n + 2, 5))
+    jac_ref[:n] = np.column_stack([-u[:, 0], -u[:, 1], -1 / sig, -u[:, 0] * dz, -u[:, 1] * dz])
+    jac_ref[n, 3] = jac_ref[n + 1, 4] = 1 / prior
+    prob = _Problem(xy, dz, sig, prior, off)
+    r, dd, dist = prob.residuals(p)
+    jac = prob.jacobian(dd, dist)
+    assert np.allclose(r, r_ref, rtol=1e-12, atol=1e-12)
+    assert np.allclose(jac, jac_ref, rtol=1e-12, atol=1e-12)
+    rn, jac2 = _point_residuals_jacobian(p, xy, dz, sig, prior, off)
+    assert np.allclose(rn, r_ref[:n], rtol=1e-12, atol=1e-12)
+    assert np.allclose(jac2, jac_ref, rtol=1e-12, atol=1e-12)

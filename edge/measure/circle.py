@@ -29,7 +29,6 @@ from edge.measure.arrays import median
 from edge.measure.errors import MeasureError
 from edge.measure.lm import _loss_rho as _loss_rho  # re-exported
 from edge.measure.lm import _loss_weights, _point_residuals_jacobian, _robust_lm
-from edge.measure.lm import _res_jac as _res_jac  # re-exported
 
 __all__ = [
     "CircleFit",

@@ -15,18 +15,9 @@ import numpy as np
 from edge.measure.errors import MeasureError
 
 
-def _residuals(p, xy, dz, sig, prior, offset):
-    d = xy - p[:2] - np.outer(dz, p[3:5])
-    return np.concatenate([(np.hypot(d[:, 0], d[:, 1]) - p[2] - offset) / sig, p[3:5] / prior])
-
-
-def _jacobian(p, xy, dz, sig, prior, offset):
-    return _point_residuals_jacobian(p, xy, dz, sig, prior, offset)[1]
-
-
 def _point_residuals_jacobian(p, xy, dz, sig, prior, offset):
-    """(N,) normalised point residuals (_residuals without the prior terms) and the (N + 2, 5)
-    Jacobian (_jacobian) at p, sharing the offsets from the axis and their norm (hypot)."""
+    """(N,) normalised point residuals (hypot(dx, dy) - r - offset) / sigma (the prior terms are
+    lean / prior) and the (N + 2, 5) Jacobian of all N + 2 residuals at p (see _Problem)."""
     n = len(xy)
     d = xy - p[:2] - dz[:, None] * p[3:5]  # np.outer(dz, lean)
     h = np.hypot(d[:, 0], d[:, 1])
@@ -55,14 +46,6 @@ def _loss_rho(loss: str, q: np.ndarray) -> np.ndarray:
     if loss == "soft_l1":
         return 2 * (np.sqrt(1 + q) - 1)
     raise MeasureError(f"unknown robust loss {loss!r}")
-
-
-def _res_jac(p, xy, dz, sig, prior, offset):
-    """Normalised residuals (N + 2,) and their Jacobian (N + 2, 5) in one pass, as the solver
-    evaluates them (_residuals and _jacobian up to rounding: sqrt(dx^2 + dy^2) for hypot)."""
-    prob = _Problem(xy, dz, sig, prior, offset)
-    r, d, dist = prob.residuals(p)
-    return r, prob.jacobian(d, dist).copy()
 
 
 class _Problem:
