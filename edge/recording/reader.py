@@ -133,9 +133,10 @@ class RecordingReader:
             ahead = self._read_ahead(pool)
             while True:
                 record, future = ahead
+                if record is None:  # the end of a complete file
+                    return
                 if isinstance(record, Damage):
-                    if record.reason:
-                        self._damaged(record.offset, record.length, record.reason, last_log)
+                    self._damaged(record.offset, record.length, record.reason, last_log)
                     return
                 offset, end, opcode = record
                 self.bytes_read = end
@@ -159,14 +160,15 @@ class RecordingReader:
                         self._note(rec)
 
     def _read_ahead(self, pool: ThreadPoolExecutor
-                    ) -> tuple[tuple[int, int, int] | Damage, Future | None]:
+                    ) -> tuple[tuple[int, int, int] | Damage | None, Future | None]:
         """The next top-level record, (offset, end, opcode), with its parsing started on
-        ``pool``; or a Damage (reason "" at the end of a complete file) where the scan stops."""
+        ``pool``; a Damage where the scan stops short; None at the end of a complete file."""
         offset = self._file.tell()
         head = self._file.read(_RECORD_HEAD.size)
         if len(head) == 0:
-            reason = "" if self.contents.complete else "file ends without a footer"
-            return Damage(offset, 0, reason, None), None
+            if self.contents.complete:
+                return None, None
+            return Damage(offset, 0, "file ends without a footer", None), None
         if len(head) < _RECORD_HEAD.size:
             return Damage(offset, self.size - offset, "truncated record header", None), None
         opcode, length = _RECORD_HEAD.unpack(head)
