@@ -499,7 +499,6 @@ def test_memory_counts_the_child_processes():
     """The status's memory includes the measurement worker's: a child process holding 64 MiB
     shows in ``children_rss_kib``."""
     import subprocess
-    import time
 
     from edge.daemon.procstats import child_pids, memory_kib
 
@@ -507,8 +506,7 @@ def test_memory_counts_the_child_processes():
     child = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True)
     try:
-        assert child.stdout.readline().strip() == "ok"
-        time.sleep(0.05)
+        assert child.stdout.readline().strip() == "ok"  # the 64 MiB are allocated by now
         assert child.pid in child_pids()
         mem = memory_kib()
         assert mem["children_rss_kib"] >= 64 << 10

@@ -38,22 +38,13 @@ def _const(name: str, arr: np.ndarray):
                               TensorProto.INT64, arr.shape, arr.ravel().tolist())
 
 
-def tiny_model(seg: bool, names: str = "{0: 'stem', 1: 'rock'}") -> onnx.ModelProto:
-    """Ultralytics-layout detect (1 x 6 x N) or segment (1 x 8 x N + 1 x 2 x 16 x 16) model."""
-    g = S // CELL
-    n = g * g
-    ys, xs = np.mgrid[0:g, 0:g]
-    boxes = np.stack([xs.ravel() * CELL + CELL / 2, ys.ravel() * CELL + CELL / 2,
-                      np.full(n, 16.0), np.full(n, 16.0)]).astype(np.float32)[None]
-    inits = [
-        _const("boxes", boxes),
-        _const("ch_g", np.array([1], np.int64)),      # input is RGB: green = channel 1
-        _const("ch_r", np.array([0], np.int64)),
-        _const("axis1", np.array([1], np.int64)),
-        _const("shape_n", np.array([1, 1, n], np.int64)),
-        _const("half", np.array(0.5, np.float32)),
-        _const("gain", np.array(20.0, np.float32)),
-    ]
+def _cell_means() -> tuple[list, list]:
+    """(initializers, nodes) of the tiny models' first layers: ``g`` / ``r``, the input's green
+    and red channels, and ``g_cell`` / ``r_cell``, their means per CELL x CELL cell."""
+    inits = [_const("ch_g", np.array([1], np.int64)),      # input is RGB: green = channel 1
+             _const("ch_g_end", np.array([2], np.int64)),
+             _const("ch_r", np.array([0], np.int64)), _const("ch_r_end", np.array([1], np.int64)),
+             _const("axis1", np.array([1], np.int64))]
     nodes = [
         helper.make_node("Slice", ["images", "ch_g", "ch_g_end", "axis1"], ["g"]),
         helper.make_node("Slice", ["images", "ch_r", "ch_r_end", "axis1"], ["r"]),
@@ -61,11 +52,28 @@ def tiny_model(seg: bool, names: str = "{0: 'stem', 1: 'rock'}") -> onnx.ModelPr
                          strides=[CELL, CELL]),
         helper.make_node("AveragePool", ["r"], ["r_cell"], kernel_shape=[CELL, CELL],
                          strides=[CELL, CELL]),
+    ]
+    return inits, nodes
+
+
+def tiny_model(seg: bool, names: str = "{0: 'stem', 1: 'rock'}") -> onnx.ModelProto:
+    """Ultralytics-layout detect (1 x 6 x N) or segment (1 x 8 x N + 1 x 2 x 16 x 16) model."""
+    g = S // CELL
+    n = g * g
+    ys, xs = np.mgrid[0:g, 0:g]
+    boxes = np.stack([xs.ravel() * CELL + CELL / 2, ys.ravel() * CELL + CELL / 2,
+                      np.full(n, 16.0), np.full(n, 16.0)]).astype(np.float32)[None]
+    inits, nodes = _cell_means()
+    inits += [
+        _const("boxes", boxes),
+        _const("shape_n", np.array([1, 1, n], np.int64)),
+        _const("half", np.array(0.5, np.float32)),
+        _const("gain", np.array(20.0, np.float32)),
+    ]
+    nodes += [
         helper.make_node("Reshape", ["g_cell", "shape_n"], ["score_stem"]),
         helper.make_node("Reshape", ["r_cell", "shape_n"], ["score_rock"]),
     ]
-    inits += [_const("ch_g_end", np.array([2], np.int64)),
-              _const("ch_r_end", np.array([1], np.int64))]
     det_inputs = ["boxes", "score_stem", "score_rock"]
     outputs = []
     if seg:
@@ -237,10 +245,9 @@ def test_end2end_layout_is_decoded_without_nms(tmp_path):
 def dynamic_model(stride: int = 8) -> onnx.ModelProto:
     """The detect model of ``tiny_model`` with a dynamic input H x W (``yolo export
     dynamic=True``): the cell centres come from the size of the pooled score map."""
-    inits = [
-        _const("ch_g", np.array([1], np.int64)), _const("ch_g_end", np.array([2], np.int64)),
-        _const("ch_r", np.array([0], np.int64)), _const("ch_r_end", np.array([1], np.int64)),
-        _const("axis1", np.array([1], np.int64)), _const("flat", np.array([1, 1, -1], np.int64)),
+    inits, nodes = _cell_means()
+    inits += [
+        _const("flat", np.array([1, 1, -1], np.int64)),
         _const("i2", np.array(2, np.int64)), _const("i3", np.array(3, np.int64)),
         _const("zero", np.array(0, np.int64)), _const("one", np.array(1, np.int64)),
         _const("cell", np.array(float(CELL), np.float32)),
@@ -248,13 +255,7 @@ def dynamic_model(stride: int = 8) -> onnx.ModelProto:
         _const("side", np.array(16.0, np.float32)), _const("nil", np.array(0.0, np.float32)),
         _const("ax0", np.array([0], np.int64)), _const("ax1", np.array([1], np.int64)),
     ]
-    nodes = [
-        helper.make_node("Slice", ["images", "ch_g", "ch_g_end", "axis1"], ["g"]),
-        helper.make_node("Slice", ["images", "ch_r", "ch_r_end", "axis1"], ["r"]),
-        helper.make_node("AveragePool", ["g"], ["g_cell"], kernel_shape=[CELL, CELL],
-                         strides=[CELL, CELL]),
-        helper.make_node("AveragePool", ["r"], ["r_cell"], kernel_shape=[CELL, CELL],
-                         strides=[CELL, CELL]),
+    nodes += [
         helper.make_node("Shape", ["g_cell"], ["shp"]),
         helper.make_node("Gather", ["shp", "i2"], ["gh"]),
         helper.make_node("Gather", ["shp", "i3"], ["gw"]),
