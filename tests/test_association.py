@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 
 from drivers.messages import CameraCalibration
-from edge.perception.association import (
-    AssociationConfig,
-    CameraView,
-    associate,
-    in_view,
-    lidar_outside_camera,
-    project,
-)
+from edge.perception.association import AssociationConfig, CameraView, associate, project
+from edge.perception.camera_merge import in_view, lidar_outside_camera
 from edge.perception.detection import Detection
 from edge.perception.lidar_stems import StemCandidate
 from edge.rig import CameraRig

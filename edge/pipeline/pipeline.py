@@ -33,12 +33,8 @@ from edge.errors import InputError
 from edge.fusion.treemap import TreeMap
 from edge.measure.stem import measure_stem
 from edge.measure.types import Rejection, StemObservation, StemPoints
-from edge.perception.association import (
-    CameraCandidate,
-    CameraView,
-    associate,
-    lidar_outside_camera,
-)
+from edge.perception.association import CameraCandidate, CameraView, associate
+from edge.perception.camera_merge import lidar_outside_camera
 from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
 from edge.perception.lidar_stems import find_stems
