@@ -10,20 +10,24 @@ from __future__ import annotations
 
 import numpy as np
 
+#: the products (index pairs into w, x, y, z) whose sums (first + sign * second) make each
+#: matrix entry, row-major: 1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy), ...
+_FIRST = (np.array([2, 1, 1, 1, 1, 2, 1, 2, 1]), np.array([2, 2, 3, 2, 1, 3, 3, 3, 1]))
+_SECOND = (np.array([3, 0, 0, 0, 3, 0, 0, 0, 2]), np.array([3, 3, 2, 3, 3, 1, 2, 1, 2]))
+_SIGN = np.array([1.0, -1.0, 1.0, 1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+_DIAGONAL = np.array([0, 4, 8])
+
 
 def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternions (normalised here) -> (N, 3, 3) rotation matrices."""
+    """(N, 4) quaternions (normalised here) -> (N, 3, 3) rotation matrices: the textbook
+    entries (1 - 2 (y^2 + z^2), 2 (xy - wz), ...), from all the pairwise products at once."""
     q = np.asarray(q_wxyz, float)
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        axis=1,
-    ).reshape(-1, 3, 3)
+    products = q[:, :, None] * q[:, None, :]  # (N, 4, 4); x * y == y * x exactly
+    # a - b is a + (-b) exactly, and 1 - 2 s is 1 - (2 s): the entries' bits are the textbook's
+    m = 2.0 * (products[:, _FIRST[0], _FIRST[1]] + _SIGN * products[:, _SECOND[0], _SECOND[1]])
+    m[:, _DIAGONAL] = 1.0 - m[:, _DIAGONAL]
+    return m.reshape(-1, 3, 3)
 
 
 def slerp(t_samples: np.ndarray, q_samples: np.ndarray, t_query: np.ndarray) -> np.ndarray:
@@ -32,10 +36,10 @@ def slerp(t_samples: np.ndarray, q_samples: np.ndarray, t_query: np.ndarray) -> 
     Returns (N, 4) unit quaternions."""
     ts = np.asarray(t_samples, np.int64)
     q = np.asarray(q_samples, float)
-    tq = np.clip(np.asarray(t_query, np.int64), ts[0], ts[-1])
+    tq = np.minimum(np.maximum(np.asarray(t_query, np.int64), ts[0]), ts[-1])
     if len(ts) == 1:
         return np.repeat(q[:1] / np.linalg.norm(q[0]), len(tq), axis=0)
-    i = np.clip(np.searchsorted(ts, tq, side="right") - 1, 0, len(ts) - 2)
+    i = np.minimum(np.maximum(np.searchsorted(ts, tq, side="right") - 1, 0), len(ts) - 2)
     span = (ts[i + 1] - ts[i]).astype(float)
     f = np.where(span > 0, (tq - ts[i]).astype(float) / np.where(span > 0, span, 1.0), 0.0)
     q0, q1 = q[i], q[i + 1]

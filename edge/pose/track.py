@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.pose.quaternion import quat_to_matrix, rot_z, slerp, yaw_zyx
-from edge.pose.series import Series
+from edge.pose.series import Derived, Series
 from edge.rig import GnssRig, Mount
 
 
@@ -81,6 +81,10 @@ class PoseTrack:
         self._fixes = Series(3 + 4 + 1)  # east, north, up; cov_en (row-major); sigma_up
         self._headings = Series(1)  # ENU yaw of the base x axis, rad
         self._attitudes = Series(4)  # IMU quaternion w, x, y, z (IMU -> ENU)
+        # the IMU's yaw at each heading and R_site_base at each fix, computed once the IMU
+        # samples bracket their times (see _final): every query reads the same ones again
+        self._heading_imu_yaw = Derived()
+        self._fix_imu = Derived()
 
     # -- samples -----------------------------------------------------------------------------
     def add_fix(
@@ -88,15 +92,19 @@ class PoseTrack:
     ) -> None:
         """An antenna position (site ENU m) with its horizontal covariance (m^2)."""
         row = np.concatenate([np.asarray(enu, float), np.asarray(cov_en, float).ravel()])
-        self._fixes.append(t_ns + self._offset_ns, np.append(row, sigma_up))
+        if not self._fixes.append(t_ns + self._offset_ns, np.append(row, sigma_up)):
+            self._fix_imu.clear()  # out of order: the indices moved
 
     def add_heading(self, t_ns: int, heading_deg: float) -> None:
         """A GNSS true heading of the base x axis, degrees clockwise from north."""
-        self._headings.append(t_ns + self._offset_ns, np.pi / 2 - np.radians(heading_deg))
+        if not self._headings.append(t_ns + self._offset_ns, np.pi / 2 - np.radians(heading_deg)):
+            self._heading_imu_yaw.clear()
 
     def add_attitude(self, t_ns: int, q_wxyz: tuple[float, float, float, float]) -> None:
         """An IMU orientation quaternion (w, x, y, z) mapping IMU-frame vectors to ENU."""
-        self._attitudes.append(t_ns, q_wxyz)
+        if not self._attitudes.append(t_ns, q_wxyz):  # it may fall between two: all anew
+            self._heading_imu_yaw.clear()
+            self._fix_imu.clear()
 
     @property
     def has_fix(self) -> bool:
@@ -159,8 +167,14 @@ class PoseTrack:
         )
         keep = self.COURSE_MARGIN + 1 if course else 2
         w = self._heading_smooth_ns  # a query averages the headings (and attitudes) this far back
-        return (self._fixes.drop_before(t_ns, keep) + self._headings.drop_before(t_ns - w, keep)
-                + self._attitudes.drop_before(t_ns - w, 2))
+        fixes = self._fixes.drop_before(t_ns, keep)
+        headings = self._headings.drop_before(t_ns - w, keep)
+        attitudes = self._attitudes.drop_before(t_ns - w, 2)
+        # the cached IMU values stay right where the first IMU sample kept is not after them
+        for derived, series, dropped in ((self._fix_imu, self._fixes, fixes),
+                                         (self._heading_imu_yaw, self._headings, headings)):
+            derived.shift(dropped, self._final(series.arrays()[0])[0] if attitudes else 0)
+        return fixes + headings + attitudes
 
     # -- the samples, in time order (read-only views) ----------------------------------------
     def fixes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -185,29 +199,29 @@ class PoseTrack:
         if not len(self._fixes):
             raise ValueError("no GNSS fix yet")
         t_lo, t_hi = int(t.min()), int(t.max())
-        all_t, _ = self._fixes.arrays()
+        all_t, all_v = self._fixes.arrays()
         n_fix = self._fixes.count_upto(self._upto) or len(all_t)
-        first, last = all_t[0], all_t[n_fix - 1]
+        first, last = int(all_t[0]), int(all_t[n_fix - 1])
         has_course = not len(self._headings) and (
             not len(self._attitudes) or self.R_base_imu is None
         )
         margin = self.COURSE_MARGIN if has_course else 1
-        ft, enu, cov_all, su_all = (a[self._fixes.window(t_lo, t_hi, margin, n_fix)]
-                                    for a in self.fixes())
+        window = self._fixes.window(t_lo, t_hi, margin, n_fix)
+        ft, v = all_t[window], all_v[window]
+        enu = v[:, :3]
         rel = (t - ft[0]).astype(float)
         frel = (ft - ft[0]).astype(float)
         antenna = np.stack([np.interp(rel, frel, enu[:, k]) for k in range(3)], axis=1)
-        idx = np.clip(np.searchsorted(ft, t), 0, len(ft) - 1)
-        cov = cov_all[idx]
-        sigma_up = su_all[idx]
+        idx = np.minimum(np.searchsorted(ft, t), len(ft) - 1)
+        cov = v[idx, 3:7].reshape(-1, 2, 2)
+        sigma_up = v[idx, 7]
         valid = (t >= first - self._max_gap_ns) & (t <= last + self._max_gap_ns)
         if len(ft) > 1:
-            prev = np.clip(idx - 1, 0, len(ft) - 1)
-            gap = ft[idx] - ft[prev]
+            gap = ft[idx] - ft[np.maximum(idx - 1, 0)]
             valid &= gap <= 2 * self._max_gap_ns
-        R, yaw_sigma = self._attitude(t, rel, frel, enu)
-        ahead = t > last
-        if ahead.any():
+        R, yaw_sigma = self._attitude(t, rel, frel, enu, self._imu_base_and_cache(t))
+        if t_hi > last:
+            ahead = t > last
             antenna, cov, sigma_up = self._extrapolate(
                 t, ahead, n_fix, antenna, cov, sigma_up, R[ahead]
             )
@@ -229,14 +243,17 @@ class PoseTrack:
         with the attitude ``R_ahead`` at each query. The covariance grows by the velocity's
         variance (from the fixes' own sigmas) times dt^2 plus an unmodelled acceleration
         (``extrapolate_accel_sigma_mps2``) times dt^2 / 2, squared."""
-        ft, enu, cov_f, su_f = (a[max(n_fix - self.VELOCITY_FIXES, 0) : n_fix]
-                                for a in self.fixes())
-        last = int(ft[-1])
-        recent = ft >= last - 1_000_000_000
-        ft, enu, cov_f, su_f = ft[recent], enu[recent], cov_f[recent], su_f[recent]
+        all_t, all_v = self._fixes.arrays()
+        last = int(all_t[n_fix - 1])
+        lo = max(n_fix - self.VELOCITY_FIXES, 0)
+        lo += int(np.searchsorted(all_t[lo:n_fix], last - 1_000_000_000))  # within 1 s
+        ft, enu = all_t[lo:n_fix], all_v[lo:n_fix, :3]
+        cov_last, su_last = all_v[n_fix - 1, 3:7].reshape(2, 2), all_v[n_fix - 1, 7]
         imu = self._imu_attitude
         if imu:
-            R_f, _ = self._attitude(ft, np.zeros(len(ft)), np.zeros(len(ft)), enu)
+            R_imu = self._fix_imu.get(lo, n_fix, lambda: self._final(all_t),
+                                      lambda a, b: self._imu_base(all_t[a:b]))
+            R_f, _ = self._attitude(ft, ft, ft, enu, R_imu)  # (rel, frel: unused with R_imu)
             enu = enu - R_f @ self._lever  # the base at each fix
         dt = (t[ahead] - last).astype(float) / 1e9
         antenna, cov, sigma_up = antenna.copy(), cov.copy(), sigma_up.astype(float).copy()
@@ -244,8 +261,8 @@ class PoseTrack:
             s = (ft - ft.mean()).astype(float) / 1e9
             sxx = float(s @ s)
             v = (s @ (enu - enu.mean(axis=0))) / sxx  # (3,) m/s
-            var_v_en = float(np.trace(cov_f[-1])) / 2 / sxx
-            var_v_up = float(su_f[-1]) ** 2 / sxx
+            var_v_en = float(np.trace(cov_last)) / 2 / sxx
+            var_v_up = float(su_last) ** 2 / sxx
         else:  # one fix: held, with an unknown velocity of about a walking pace
             v = np.zeros(3)
             var_v_en = var_v_up = 1.0
@@ -253,18 +270,22 @@ class PoseTrack:
         if imu:
             antenna[ahead] += R_ahead @ self._lever
         accel = (0.5 * self._accel_sigma * dt**2) ** 2
-        cov[ahead] = cov_f[-1] + ((var_v_en * dt**2 + accel)[:, None, None] * np.eye(2))
-        sigma_up[ahead] = np.sqrt(su_f[-1] ** 2 + var_v_up * dt**2 + accel)
+        cov[ahead] = cov_last + ((var_v_en * dt**2 + accel)[:, None, None] * np.eye(2))
+        sigma_up[ahead] = np.sqrt(su_last**2 + var_v_up * dt**2 + accel)
         return antenna, cov, sigma_up
 
     def _attitude(
-        self, t: np.ndarray, rel: np.ndarray, frel: np.ndarray, enu: np.ndarray
+        self, t: np.ndarray, rel: np.ndarray, frel: np.ndarray, enu: np.ndarray,
+        R_imu: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
+        """(R_site_base (N, 3, 3), yaw sigma (N,) rad) at ``t``; ``R_imu``: the IMU's at ``t``
+        where the caller has it (else computed here where there is an IMU)."""
         n = len(t)
         t_lo, t_hi = int(t.min()), int(t.max())
-        R_imu = None  # R_site_base from the IMU: its roll and pitch are kept, its yaw replaced
-        if len(self._attitudes) and self.R_base_imu is not None:
+        # R_site_base from the IMU: its roll and pitch are kept, its yaw replaced
+        if R_imu is None and len(self._attitudes) and self.R_base_imu is not None:
             R_imu = self._imu_base(t)
+        if R_imu is not None:
             yaw_imu = yaw_zyx(R_imu)
             yaw = yaw_imu
             yaw_sigma = np.full(n, self._imu_yaw_sigma)
@@ -295,17 +316,54 @@ class PoseTrack:
         interpolated ones without a step."""
         w = self._heading_smooth_ns
         end = self._headings.count_upto(self._upto) or None
-        ht, hy = (a[self._headings.window(int(t.min()) - w, int(t.max()) + w, 1, end)]
-                  for a in self.headings())
-        d = hy - yaw_zyx(self._imu_base(ht))
+        window = self._headings.window(int(t.min()) - w, int(t.max()) + w, 1, end)
+        all_t, all_v = self._headings.arrays()
+        ht, hy = all_t[window], all_v[window, 0]
+        yaw_imu = self._heading_imu_yaw.get(window.start, window.stop, lambda: self._final(all_t),
+                                            lambda a, b: yaw_zyx(self._imu_base(all_t[a:b])))
+        d = hy - yaw_imu
         d = d[0] + np.angle(np.exp(1j * (d - d[0])))  # no wrap between samples
         csum = np.concatenate([[0.0], np.cumsum(d)])
         lo = np.searchsorted(ht, t - w, side="left")
         hi = np.searchsorted(ht, t + w, side="right")
         empty = hi <= lo
-        lo = np.where(empty, np.clip(lo - 1, 0, len(ht) - 1), lo)
+        lo = np.where(empty, np.maximum(lo - 1, 0), lo)  # lo - 1 < len(ht)
         hi = np.where(empty, lo + 1, hi)
         return (csum[hi] - csum[lo]) / (hi - lo)
+
+    def _final(self, t_samples: np.ndarray) -> tuple[int, int]:
+        """The index range of ``t_samples`` (sorted, int64 ns) whose IMU attitude no later IMU
+        sample can change: the times from the first IMU sample to before the newest one (the
+        slerp's two samples are in; an IMU sample out of order, or a trim, is handled by the
+        callers of Derived)."""
+        t_att, _ = self._attitudes.arrays()
+        lo, hi = np.searchsorted(t_samples, t_att[[0, -1]])
+        return int(lo), int(hi)
+
+    def _imu_base_and_cache(self, t: np.ndarray) -> np.ndarray | None:
+        """``_imu_base(t)`` (None without an IMU), with the IMU at the headings and fixes that
+        have become final since the last query in the same slerp (one call, not three: the
+        result of each time is its own, whatever else is in the batch)."""
+        if not self._imu_attitude:
+            return None
+        todo = []
+        for derived, series in ((self._heading_imu_yaw, self._headings),
+                                (self._fix_imu, self._fixes)):
+            if len(series):
+                times = series.arrays()[0]
+                end = self._final(times)[1]
+                start = derived.next_missing(end)
+                if start is not None:
+                    todo.append((derived, times[start:end], start))
+        if not todo:
+            return self._imu_base(t)
+        R = self._imu_base(np.concatenate([t, *(times for _, times, _ in todo)]))
+        k = len(t)
+        for derived, times, start in todo:
+            part = R[k : k + len(times)]
+            k += len(times)
+            derived.put(start, yaw_zyx(part) if derived is self._heading_imu_yaw else part)
+        return R[: len(t)]
 
     def _imu_base(self, t: np.ndarray) -> np.ndarray:
         """(N, 3, 3) R_site_base from the IMU orientations at ``t`` (slerp; held past either
