@@ -9,6 +9,7 @@ re-exported here.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,7 +75,8 @@ def _radial_sigmas(xy, ray, rng, centre, range_sigma_m, angle_sigma_rad, beam_di
                    radius_m):
     """radial_point_sigmas with the rays (sensor -> point, (N, 2) m) and their lengths given."""
     normal = xy - centre
-    cosphi = np.abs((ray * normal).sum(axis=1)) / np.maximum(rng * _row_norms(normal), 1e-12)
+    cosphi = np.abs(np.add.reduce(ray * normal, axis=1)) / np.maximum(rng * _row_norms(normal),
+                                                                    1e-12)
     cosphi = np.minimum(cosphi, 1.0)  # >= 0 already
     ang2 = angle_sigma_rad**2 + (0.5 * beam_divergence_rad) ** 2 / 3
     sin2 = 1 - cosphi**2
@@ -152,7 +154,7 @@ def fit_geometric(
     off = np.zeros(len(xy)) if offsets is None else np.asarray(offsets, dtype=np.float64)
     args = (xy, dz, sig, lean_prior_sigma, off)
     p, ok = _robust_lm(x0, args, loss, f_scale_sigmas, np.array([0.05, 0.05, 0.05, 0.1, 0.1]))
-    if not ok or not np.all(np.isfinite(p)) or p[2] <= 0:
+    if not ok or not all(map(math.isfinite, p.tolist())) or p[2] <= 0:
         raise MeasureError("geometric circle fit did not converge")
     n = len(xy)
     rn, jw = _point_residuals_jacobian(p, *args)  # normalised residuals, Jacobian
@@ -165,8 +167,10 @@ def fit_geometric(
         raise MeasureError("circle fit Jacobian is singular (degenerate point layout)") from exc
     if not np.isfinite(cov_nominal).all() or (cov_nominal.diagonal() <= 0).any():
         raise MeasureError("circle fit covariance is not positive (ill-conditioned point layout)")
-    dof = max(1.0, float(w.sum()) - 3.0)
-    s2 = float((w * rn**2).sum() / dof)
+    # np.add.reduce: what .sum() calls, without its Python wrapper
+    w_sum = np.add.reduce(w)
+    dof = max(1.0, float(w_sum) - 3.0)
+    s2 = float(np.add.reduce(w * rn**2) / dof)
     r_m = rn * sig
     cov_common = np.zeros((5, 5))
     if common_sigma is not None and groups is not None:
@@ -175,7 +179,7 @@ def fit_geometric(
         infl = (cov_nominal @ jw[:n].T) * (sqrt_w * e)[None, :]  # (5, N) per-point influence
         for g in sorted(set(grp[grp >= 0].tolist())):  # np.unique's order
             hg = infl[:, grp == g]
-            tot = hg.sum(axis=1)
+            tot = np.add.reduce(hg, axis=1)
             cov_common += tot[:, None] * tot[None, :] - hg @ hg.T  # np.outer(tot, tot) - ...
         vals, vecs = np.linalg.eigh(0.5 * (cov_common + cov_common.T))
         cov_common = (vecs * np.clip(vals, 0, None)) @ vecs.T
@@ -185,8 +189,8 @@ def fit_geometric(
         cov_nominal=cov_nominal,
         residuals=r_m,
         weights=w,
-        residual_rms_m=float(np.sqrt((w * r_m**2).sum() / dof)),
-        nominal_rms_m=float(np.sqrt((w * sig**2).sum() / w.sum())),
+        residual_rms_m=float(np.sqrt(np.add.reduce(w * r_m**2) / dof)),
+        nominal_rms_m=float(np.sqrt(np.add.reduce(w * sig**2) / w_sum)),
         z_ref=float(z_ref),
         n_points=n,
         cov_common=cov_common,
@@ -219,7 +223,8 @@ def fit_robust(
     extra_sigma: np.ndarray | None = None,
     groups: np.ndarray | None = None,
     max_fits: int = 3,
-) -> tuple[CircleFit, np.ndarray]:
+    inliers: bool = True,
+) -> tuple[CircleFit, np.ndarray | None]:
     """The stem-section fit: MSAC initialisation (algebraic where that fails), geometric fit
     with the robust loss on the points near it, then refits on the points within inlier_sigmas
     of the fit (a robust loss alone still leans towards many one-sided mixed pixels). Returns
@@ -231,7 +236,9 @@ def fit_robust(
     expected outward radial offsets of the points (m); extra_sigma (N,): radial 1-sigma (m)
     added in quadrature to the LiDAR noise (e.g. beam-footprint edge samples); groups (N,) int
     (-1: none): extra_sigma is one error common to the points of a group (see fit_geometric);
-    max_fits: geometric fits at most (refits while the inlier set changes)."""
+    max_fits: geometric fits at most (refits while the inlier set changes); inliers False: the
+    caller takes no mask (None is returned for it), so none is computed after the last allowed
+    fit."""
     xy = _check_xy(xy)
     sensor_xy = np.asarray(sensor_xy, dtype=np.float64)
     ray = xy - sensor_xy
@@ -253,11 +260,12 @@ def fit_robust(
     off = np.zeros(len(xy)) if offsets is None else np.asarray(offsets, np.float64)
     extra2 = 0.0 if extra_sigma is None else np.asarray(extra_sigma, np.float64) ** 2
     keep = np.abs(np.hypot(xy[:, 0] - init[0], xy[:, 1] - init[1]) - init[2] - off) < tol
-    common = (None if extra_sigma is None else
-              np.broadcast_to(np.asarray(extra_sigma, float), (len(xy),)))
+    common = None if extra_sigma is None else np.asarray(extra_sigma, float)
+    if common is not None and common.shape != (len(xy),):  # broadcast_to costs ~10 us a call
+        common = np.broadcast_to(common, (len(xy),))
     grp = None if groups is None else np.asarray(groups)
     fit = None
-    for _ in range(max_fits):
+    for i in range(max_fits):
         sig = _radial_sigmas(xy, ray, rng, np.array(init[:2]), range_sigma_m, angle_sigma_rad,
                              beam_divergence_rad, min(max(float(init[2]), 0.02), 1.0))
         sig = np.sqrt(sig**2 + extra2)
@@ -269,10 +277,12 @@ def fit_robust(
                             offsets=off[keep],
                             common_sigma=None if common is None else common[keep],
                             groups=None if grp is None else grp[keep])
+        if not inliers and i == max_fits - 1:
+            return fit, None  # no refit follows: its mask is only the caller's, who takes none
         init = tuple(fit.params[:3])
         scale = max(1.0, fit.residual_rms_m / max(fit.nominal_rms_m, 1e-9))
         new_keep = np.abs(circle_residuals(fit, xy, z) - off) < inlier_sigmas * scale * sig
-        if np.array_equal(new_keep, keep):
+        if (new_keep == keep).all():  # np.array_equal of two (N,) masks
             break
         keep = new_keep
-    return fit, keep
+    return fit, keep if inliers else None

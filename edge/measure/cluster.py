@@ -24,12 +24,12 @@ def main_cluster(xy: np.ndarray, eps_m: float, k_neighbours: int = 12) -> np.nda
     k = min(k_neighbours, n)
     _, idx = cKDTree(xy).query(xy, k=k, distance_upper_bound=eps_m)
     idx = np.asarray(idx).reshape(n, k)
-    ok = idx < n  # a missing neighbour (none within eps_m) has index n
-    # row i of the link graph holds point i's neighbours, in CSR form directly
-    indptr = np.zeros(n + 1, dtype=np.intp)
-    np.cumsum(ok.sum(axis=1), out=indptr[1:])
-    cols = idx[ok]
-    graph = csr_matrix((np.ones(len(cols)), cols, indptr), shape=(n, n))
+    # row i of the link graph holds point i's k neighbours, in CSR form directly: a missing one
+    # (none within eps_m, index n) becomes a link of i to itself, which joins nothing; int32
+    # indices, those connected_components works on (no conversion inside it)
+    cols = np.where(idx < n, idx, np.arange(n)[:, None]).astype(np.int32).ravel()
+    indptr = np.arange(0, n * k + 1, k, dtype=np.int32)
+    graph = csr_matrix((np.ones(n * k), cols, indptr), shape=(n, n))
     # components are labelled in order of their lowest point index: the same whatever the order
     # of the links
     _, labels = connected_components(graph, directed=False)

@@ -187,14 +187,15 @@ def extreme_points_diameter(
         if hi_i - lo_i < min_ring_points:
             continue
         sel = order[lo_i:hi_i]
-        s_k = sensor_xy[sel].sum(axis=0) / len(sel)  # the ring's mean sensor position
+        # the ring's mean sensor position (np.add.reduce: .sum() without its Python wrapper)
+        s_k = np.add.reduce(sensor_xy[sel], axis=0) / len(sel)
         v = xy[sel] - s_k
         c_dir = centre_guess - s_k
         c_dir = c_dir / max(norm(c_dir), 1e-9)
         c0, c1 = c_dir.tolist()
         az = np.arctan2(c0 * v[:, 1] - c1 * v[:, 0], v @ c_dir)
         az_sorted = np.sort(az)
-        step = median(np.diff(az_sorted))
+        step = median(az_sorted[1:] - az_sorted[:-1])  # np.diff's subtraction
         # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
         vv = v * v
         rng_all = np.sqrt(vv[:, 0] + vv[:, 1])

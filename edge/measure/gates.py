@@ -53,7 +53,8 @@ def arc_degrees(xy: np.ndarray, centre: np.ndarray) -> float:
     if len(xy) < 2:
         return 0.0
     ang = np.sort(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0]))
-    gaps = np.diff(np.concatenate([ang, [ang[0] + 2 * np.pi]]))
+    ring = np.concatenate([ang, [ang[0] + 2 * np.pi]])
+    gaps = ring[1:] - ring[:-1]  # np.diff's subtraction
     return float(np.degrees(2 * np.pi - gaps.max()))
 
 

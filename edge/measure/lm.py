@@ -14,6 +14,8 @@ import numpy as np
 
 from edge.measure.errors import MeasureError
 
+_EYE5 = np.eye(5)  # read only
+
 
 def _point_residuals_jacobian(p, xy, dz, sig, prior, offset):
     """(N,) normalised point residuals (hypot(dx, dy) - r - offset) / sigma (the prior terms are
@@ -65,8 +67,10 @@ class _Problem:
         self.jac = np.zeros((n + 2, 5))
         self.jac[:n, 2] = -1.0 / sig
         self.jac[n, 3] = self.jac[n + 1, 4] = 1.0 / prior
-        self.w = np.ones(n + 2)  # IRLS weights; the prior terms' stay 1
         self.jw = np.empty((n + 2, 5))
+        # two IRLS weight buffers (N + 2,): the accepted point's and a trial point's; the prior
+        # terms' weights stay 1
+        self.w_bufs = (np.ones(n + 2), np.ones(n + 2))
 
     def residuals(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised residuals (N + 2,) at p (a new array), with the (2, N) offsets from the
@@ -84,28 +88,32 @@ class _Problem:
         """The (N + 2, 5) Jacobian from residuals()' offsets and norms: the problem's buffer,
         overwritten by the next call."""
         n = self.n
-        inv = 1.0 / (np.maximum(dist, 1e-12) * self.sig)
+        # d * (-1 / x) is -(d / x) bit for bit (rounding is symmetric in the sign): no negation
+        neg_inv = -1.0 / (np.maximum(dist, 1e-12) * self.sig)
         cols = self.jac.T  # (5, N + 2) view: the Jacobian's columns
-        np.negative(d * inv, out=cols[:2, :n])  # -ux, -uy
+        np.multiply(d, neg_inv, out=cols[:2, :n])  # -ux, -uy
         np.multiply(cols[:2, :n], self.dz, out=cols[3:5, :n])  # -ux dz, -uy dz
         return self.jac
 
-    def linearise(self, r, d, dist, wq) -> tuple[np.ndarray, np.ndarray]:
+    def linearise(self, r, d, dist, w) -> tuple[np.ndarray, np.ndarray]:
         """(J^T W J (5, 5), J^T W r (5,)) at residuals r (with residuals()' d, dist) and the
-        points' IRLS weights wq (N,)."""
+        IRLS weights w (N + 2,) of all residuals (the prior terms' are 1; see w_bufs)."""
         jac = self.jacobian(d, dist)
-        self.w[: self.n] = wq
-        jw = np.multiply(jac, self.w[:, None], out=self.jw)
+        jw = np.multiply(jac, w[:, None], out=self.jw)
         return jw.T @ jac, jw.T @ r
 
 
-def _rho_and_weights(loss: str, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rho(q), rho'(q)) of scipy's losses (_loss_rho, _loss_weights) at q = (residual /
-    f_scale)^2; soft_l1 shares its square root."""
+def _rho_sum_and_weights(loss: str, q: np.ndarray, w_out: np.ndarray) -> float:
+    """sum(rho(q)) of scipy's losses (_loss_rho) at q = (residual / f_scale)^2 (N,), with the
+    IRLS weights rho'(q) (_loss_weights) written into w_out (N,). soft_l1 shares its square
+    root, and sums s - 1 then doubles: doubling is exact, so each partial sum of numpy's
+    pairwise sum is the same as for 2 (s - 1), bit for bit."""
     if loss == "soft_l1":
         s = np.sqrt(1 + q)
-        return 2 * (s - 1), 1 / s
-    return _loss_rho(loss, q), _loss_weights(loss, q)
+        np.divide(1.0, s, out=w_out)
+        return 2.0 * np.add.reduce(s - 1)
+    w_out[...] = _loss_weights(loss, q)
+    return np.add.reduce(_loss_rho(loss, q))  # rho.sum()
 
 
 def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
@@ -121,16 +129,17 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
     diag_floor = 1e-12 * (1.0 / x_scale**2)
     f2 = f_scale**2
 
-    def cost_of(r):
-        """(cost, the points' IRLS weights rho'(q)) of residuals r."""
-        rho, wq = _rho_and_weights(loss, r[:n] ** 2 / f2)
-        return 0.5 * (f2 * np.add.reduce(rho) + r[n] ** 2 + r[n + 1] ** 2), wq  # rho.sum()
+    def cost_of(r, w):
+        """The cost of residuals r, with the points' IRLS weights rho'(q) written into w[:N]
+        (w: one of prob.w_bufs)."""
+        rho_sum = _rho_sum_and_weights(loss, r[:n] ** 2 / f2, w[:n])
+        return 0.5 * (f2 * rho_sum + r[n] ** 2 + r[n + 1] ** 2)
 
     x = np.asarray(x0, float).copy()
     r, d, dist = prob.residuals(x)
-    cost, wq = cost_of(r)
+    wq, w_trial = prob.w_bufs
+    cost = cost_of(r, wq)
     lam = 1e-3
-    eye = np.eye(5)
     for _ in range(max_iter):
         # the Jacobian only at accepted points that are not the last (a rejected step or the
         # converged point never uses it)
@@ -138,15 +147,16 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
         diag = np.maximum(a.diagonal(), diag_floor)
         while True:
             try:
-                dx = -np.linalg.solve(a + lam * diag * eye, g)
+                # the step is -dx: x - dx is x + (-dx) bit for bit
+                dx = np.linalg.solve(a + lam * diag * _EYE5, g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 if lam > 1e12:
                     return x, False
                 continue
-            x_new = x + dx
+            x_new = x - dx
             r_new, d_new, dist_new = prob.residuals(x_new)
-            cost_new, wq_new = cost_of(r_new)
+            cost_new = cost_of(r_new, w_trial)
             if math.isfinite(cost_new) and cost_new <= cost:
                 break
             lam *= 10
@@ -156,7 +166,8 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
         done = cost - cost_new <= 1e-8 * max(cost, 1e-300) or all(
             abs(step) <= 1e-8 * (abs(xi) + si)
             for step, xi, si in zip(dx.tolist(), x.tolist(), x_scale_list, strict=True))
-        x, r, d, dist, cost, wq = x_new, r_new, d_new, dist_new, cost_new, wq_new
+        x, r, d, dist, cost = x_new, r_new, d_new, dist_new, cost_new
+        wq, w_trial = w_trial, wq
         lam = max(lam / 10, 1e-9)
         if done:
             return x, True

@@ -79,7 +79,7 @@ def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
         loss=cfg.robust_loss, f_scale_sigmas=cfg.f_scale_sigmas,
         lean_prior_sigma=cfg.lean_prior_sigma, inlier_sigmas=cfg.inlier_sigmas,
         algebraic=cfg.algebraic, init=init, offsets=offsets, extra_sigma=extra, groups=groups,
-        max_fits=max_fits,
+        max_fits=max_fits, inliers=False,
     )
     return fit
 
@@ -237,8 +237,13 @@ def measure_stem(
     names = [c.name for c in candidates]
     dbh = np.array([c.dbh_cm for c in candidates])
     ref = median(dbh)  # shape sigmas scale with the stem, not with a wild candidate
-    rel = {(ka, kb): unc.shape_rel_cov(ka, kb, arc, cfg.shape_harmonic_rms)
-           for ka in {c.kind for c in candidates} for kb in {c.kind for c in candidates}}
+    rel: dict[tuple[str, str], float] = {}
+    kinds = {c.kind for c in candidates}
+    for ka in kinds:
+        for kb in kinds:  # shape_rel_cov is symmetric in the kinds: each pair once
+            if (kb, ka) not in rel:
+                rel[ka, kb] = rel[kb, ka] = unc.shape_rel_cov(ka, kb, arc,
+                                                              cfg.shape_harmonic_rms)
     c_shape = ref**2 * (np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates])
                         + np.diag([c.excess_rel**2 for c in candidates]))
     # noise: circle and slices use disjoint points; the extreme points share theirs and the
