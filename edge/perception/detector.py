@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import ast
 import logging
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,11 +96,14 @@ class Letterbox:
     input_hw: tuple[int, int]
 
 
-def letterbox(image_bgr: np.ndarray, hw: tuple[int, int], stride: int | None = None
-              ) -> tuple[np.ndarray, Letterbox]:
+def letterbox(image_bgr: np.ndarray, hw: tuple[int, int], stride: int | None = None,
+              out: np.ndarray | None = None) -> tuple[np.ndarray, Letterbox]:
     """(1 x 3 x H x W float32 RGB 0..1 tensor, its Letterbox) of an H0 x W0 x 3 uint8 BGR image,
     as ultralytics letterboxes (aspect kept, centred, grey 114) into ``hw``; with ``stride``
-    (rect), padded only to the next multiple of it. Shrinking is area-averaged."""
+    (rect), padded only to the next multiple of it. Shrinking is area-averaged.
+
+    ``out``: a float32 array written and returned as the tensor where its shape is the
+    tensor's (a fresh 3 MB array per frame costs more in page faults than the writing)."""
     h0, w0 = image_bgr.shape[:2]
     h, w = hw
     r = min(h / h0, w / w0)
@@ -113,7 +117,11 @@ def letterbox(image_bgr: np.ndarray, hw: tuple[int, int], stride: int | None = N
             (nw, nh), method, reducing_gap=2.0 if r < 0.5 else None))
     dw, dh = (w - nw) / 2, (h - nh) / 2
     top, left = round(dh - 0.1), round(dw - 0.1)
-    x = np.full((1, 3, h, w), PAD_VALUE, np.float32)  # planar RGB, written in one pass each
+    if out is not None and out.shape == (1, 3, h, w) and out.dtype == np.float32:
+        x = out
+        x.fill(PAD_VALUE)
+    else:
+        x = np.full((1, 3, h, w), PAD_VALUE, np.float32)  # planar RGB, written in one pass each
     x[0, :, top:top + nh, left:left + nw] = small.transpose(2, 0, 1)[::-1]
     x *= np.float32(1.0 / 255.0)
     return x, Letterbox(r, float(left), float(top), (h, w))
@@ -234,6 +242,7 @@ class OnnxDetector:
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
             raise InputError(f"{self.path}: not a loadable ONNX model ({exc})") from exc
         self.layout = inspect_model(self.session, self.path)
+        self._buffer = threading.local()  # each thread's input tensor, reused frame to frame
 
     @property
     def names(self) -> dict[int, str]:
@@ -244,14 +253,19 @@ class OnnxDetector:
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3 or image_bgr.dtype != np.uint8:
             raise InputError(f"detector input must be H x W x 3 uint8 BGR, got "
                              f"{image_bgr.dtype} {image_bgr.shape}")
-        x, lb = self.letterbox(image_bgr)
-        outs = self.session.run(None, {self.layout.input_name: x.astype(self.layout.input_dtype)})
+        buffer = getattr(self._buffer, "x", None)
+        x, lb = self.letterbox(image_bgr, out=buffer)
+        self._buffer.x = x
+        outs = self.session.run(
+            None, {self.layout.input_name: x.astype(self.layout.input_dtype, copy=False)})
         return [np.asarray(o, np.float32) for o in outs], lb
 
-    def letterbox(self, image_bgr: np.ndarray) -> tuple[np.ndarray, Letterbox]:
-        """The model's input tensor for one BGR image (square, or rect for a dynamic input)."""
+    def letterbox(self, image_bgr: np.ndarray, out: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, Letterbox]:
+        """The model's input tensor for one BGR image (square, or rect for a dynamic input);
+        ``out`` as for ``letterbox``."""
         lay = self.layout
-        return letterbox(image_bgr, lay.input_hw, lay.stride if lay.dynamic_hw else None)
+        return letterbox(image_bgr, lay.input_hw, lay.stride if lay.dynamic_hw else None, out)
 
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Stem detections in pixels of ``image`` (H x W x 3 uint8 BGR), best score first."""
