@@ -54,6 +54,18 @@ def _dense_cells(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     return ids // width + i_lo, ids % width + j_lo, lookup[flat]
 
 
+def _window_range(
+    grid: np.ndarray, k: int, ni: int, nj: int, any_nan: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) over each k x k block of ``grid`` ((ni + k - 1, nj + k - 1) -> (ni, nj)),
+    NaN ignored (all NaN: NaN); ``any_nan``: NaN where any value of the block is NaN."""
+    low, high = (np.minimum, np.maximum) if any_nan else (np.fmin, np.fmax)
+    lo = low.reduce([grid[a : a + ni] for a in range(k)])
+    hi = high.reduce([grid[a : a + ni] for a in range(k)])
+    return (low.reduce([lo[:, a : a + nj] for a in range(k)]),
+            high.reduce([hi[:, a : a + nj] for a in range(k)]))
+
+
 class GroundMap:
     """Per-cell samples in ring buffers (one row per cell, the ``max_samples`` most recent scans'
     low quantiles); a cell's median is recomputed, for all cells asked at once, only when it
@@ -213,6 +225,70 @@ class GroundMap:
                 w = 1.0 / (d + 0.25 * c.cell_m)
                 return float(np.sum(w * h) / np.sum(w))
         return None
+
+    #: how far (m) ``heights`` may round past the range of the cell grounds it averages; the
+    #: span test widens its bounds by this
+    SPAN_SLACK_M = 1e-3
+    #: ``heights_in_span`` bounds the grounds on a grid only with this many points per cell of
+    #: it (a window of 5 sweeps has about 12, one sweep about 3)
+    SPAN_POINTS_PER_CELL = 6
+
+    def heights_in_span(
+        self, xyz: np.ndarray, low: float, high: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The points (N, 3) site ENU whose height above the ground is within [low, high] m:
+        (their indices (K,), increasing; their ground (K,) m), bit for bit what
+        ``heights`` and the test ``low <= z - ground <= high`` give, but ``heights`` runs only
+        on the points that can pass. A point's ground is a weighted mean of the grounds of the
+        cells (i0, j0)..(i0 + 1, j0 + 1) (bilinear) or, failing that, of some within 2 of
+        (i0 + 1, j0 + 1) (``_wide``; its floor may give i0 there), or NaN (which fails the
+        test), with i0 = floor(x / cell - 0.5) one of floor(x / cell) and the one before: so
+        a point whose z is outside [low, high] plus the range of the grounds within 3 cells
+        of floor(x / cell) cannot pass."""
+        c = self.config
+        east, north, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        if len(z) == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        # the cell of x / cell (heights' cell is this one or the one before)
+        fi, fj = np.floor(east / c.cell_m), np.floor(north / c.cell_m)
+        box = fi.min(), fi.max(), fj.min(), fj.max()
+        size = (box[1] - box[0] + 7) * (box[3] - box[2] + 7)  # the grid below
+        # the grid's cost goes with its cells, the saving with the points: with few points a
+        # cell (a single sweep), or no dense grid for the box, every point
+        if not np.isfinite(size) or size > 1 << 20 or len(z) < self.SPAN_POINTS_PER_CELL * size:
+            candidates = None
+        else:
+            i_lo, j_lo = int(box[0]), int(box[2])
+            ni, nj = int(box[1]) - i_lo + 1, int(box[3]) - j_lo + 1
+            # the cells' grounds over the box grown by the search reach, NaN where unknown
+            gi, gj = np.meshgrid(np.arange(i_lo - 3, i_lo + ni + 3),
+                                 np.arange(j_lo - 3, j_lo + nj + 3), indexing="ij")
+            grid = self._heights_of(self._rows(_keys(gi.ravel(), gj.ravel()), False))
+            grid = grid.reshape(gi.shape)
+            # per box cell, the range of the grounds within 3 cells each way (NaN: none known);
+            # within 1 where those 3 x 3 are all known: the bilinear corners then always are
+            lo, hi = _window_range(grid, 7, ni, nj)
+            lo1, hi1 = _window_range(grid[2:-2, 2:-2], 3, ni, nj, any_nan=True)
+            near = ~np.isnan(lo1)
+            lo, hi = np.where(near, lo1, lo), np.where(near, hi1, hi)
+            z_min = (lo + (low - self.SPAN_SLACK_M)).ravel()
+            z_max = (hi + (high + self.SPAN_SLACK_M)).ravel()
+            cell = fi.astype(np.int64)
+            cell -= i_lo
+            cell *= nj
+            cell += fj.astype(np.int64)
+            cell -= j_lo
+            # NaN bounds compare false: no ground near, no point
+            candidates = np.flatnonzero((z >= np.take(z_min, cell)) & (z <= np.take(z_max, cell)))
+        if candidates is None:
+            gz = self.heights(east, north)
+            h = z - gz
+            keep = np.flatnonzero((h >= low) & (h <= high))
+            return keep, gz[keep]
+        gz = self.heights(east[candidates], north[candidates])
+        h = z[candidates] - gz
+        inside = (h >= low) & (h <= high)
+        return candidates[inside], gz[inside]
 
     def heights(self, east: np.ndarray, north: np.ndarray) -> np.ndarray:
         """Ground under many points (m), bilinear between cell centres so it is continuous
