@@ -1,6 +1,6 @@
 """The fast paths of the replay give exactly what the straightforward code gives: the direct CDR
 decoder vs mcap_ros2's dynamic one, the chunk parser vs mcap's, the vectorised ground map vs a
-per-cell reference, the deskew's shared pose query vs ``PoseTrack.at``, and measurement in a
+per-cell reference, the deskew's shared pose query vs ``PoseTrack.at``, and the window stage in a
 worker process vs in-process (the whole pipeline, byte-identical inventory and counters)."""
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ from drivers.messages import LidarPacket, NmeaSentence, XbusMessage
 from edge.config import RecordingConfig
 from edge.errors import RecordingError
 from edge.measure.config import MeasureConfig
-from edge.measure.errors import MeasureError
-from edge.measure.stem import measure_stem
-from edge.measure.types import StemPoints
+from edge.perception.association import AssociationConfig
 from edge.perception.ground import GroundConfig, GroundMap
-from edge.pipeline.measure_pool import MeasurePool
+from edge.perception.lidar_stems import LidarStemConfig
 from edge.pipeline.run import run_replay
+from edge.pipeline.window_pool import WindowPool, WindowWorkerError
+from edge.pipeline.window_stage import WindowJob, WindowSettings, run_window
 from edge.pose import PoseTrack, lidar_to_site
 from edge.pose.deskew import deskew
 from edge.recording import Recorder, fastcdr, layout
@@ -245,29 +245,58 @@ def test_the_deskew_pose_at_the_scan_middle_is_that_of_track_at() -> None:
     assert deskew(xyz, t, track, lidar, int(t.max()) + 10**9)[3] is None  # outside: not given
 
 
-# -- measurement in a worker process ------------------------------------------------------------
+# -- the window stage in a worker process -------------------------------------------------------
 
 
-def _candidates(n: int) -> list[StemPoints]:
+def _jobs(n: int) -> list[WindowJob]:
+    """Windows of one synthetic stem each (its points from 0.3 m above a flat ground up)."""
     from measure_synth import synth_stem
 
     rng = np.random.default_rng(8)
-    return [synth_stem(rng, kind)[0] for kind in ("circle", "ellipse", "lobed") * (n // 3)]
+    jobs = []
+    for kind in ("circle", "ellipse", "lobed") * (n // 3):
+        p = synth_stem(rng, kind, range_m=float(rng.uniform(3.0, 6.0)))[0]
+        n_points, ground = len(p.xyz), float(np.percentile(p.xyz[:, 2], 1)) - 0.3
+        jobs.append(WindowJob(p.t_ns, p.xyz, p.sensor_xyz, np.zeros(n_points, np.int32),
+                              np.full(n_points, ground), p.pose_cov_en, p.heading_sigma_rad))
+    return jobs
 
 
-def test_the_worker_measures_exactly_as_in_process() -> None:
-    points = _candidates(9)
-    config = MeasureConfig()
-    with MeasurePool(config) as pool:
-        futures = [pool.submit(points[:4]), pool.submit([]), pool.submit(points[4:])]
-        got = [r for f in futures for r in f.result(timeout=120)[0]]
-        bad = dataclasses.replace(points[0], xyz=np.zeros((5, 2)))
-        with pytest.raises(MeasureError):
-            pool.submit([bad]).result(timeout=120)
-        assert len(pool.submit(points[:1]).result(timeout=120)[0]) == 1  # still serving
-    want = [measure_stem(p, config) for p in points]
-    assert repr(got) == repr(want)  # every field, every float
-    assert any(type(r).__name__ == "StemObservation" for r in want)
+def _settings() -> WindowSettings:
+    return WindowSettings(LidarStemConfig(), AssociationConfig(), True, MeasureConfig(), 0.02,
+                          0.0015, (0.01, 0.01, 0.01), (0.002, 0.002, 0.003), 1.0)
+
+
+@pytest.mark.parametrize("start", ["spawn", "fork"])
+def test_the_worker_runs_windows_exactly_as_in_process(start) -> None:
+    jobs, settings = _jobs(9), _settings()
+    with WindowPool(settings, start) as pool:
+        assert pool.start_method == start
+        futures = [pool.submit(job) for job in jobs]
+        got = [f.result(timeout=120) for f in futures]
+        bad = dataclasses.replace(jobs[0], xyz=np.zeros((5, 2)))
+        with pytest.raises(IndexError):
+            pool.submit(bad).result(timeout=120)
+        assert pool.submit(jobs[0]).result(timeout=120).counters  # still serving
+    want = [run_window(job, settings) for job in jobs]
+    # every field, every float (the seconds excepted: they are the worker's own)
+    assert repr([(w.counters, w.rejections, w.results, w.bias_cov) for w in got]) == repr(
+        [(w.counters, w.rejections, w.results, w.bias_cov) for w in want])
+    assert sum(type(r).__name__ == "StemObservation" for w in want for r in w.results) >= 3
+
+
+@pytest.mark.parametrize("start", ["spawn", "fork"])
+def test_a_dead_worker_fails_what_is_pending(start) -> None:
+    jobs = _jobs(3)
+    pool = WindowPool(_settings(), start)
+    try:
+        assert pool.submit(jobs[0]).result(timeout=120).counters
+        pool._proc.kill()
+        pool._proc.wait(timeout=30)
+        with pytest.raises(WindowWorkerError):
+            pool.submit(jobs[1]).result(timeout=30)  # refused, or failed when the reader sees it
+    finally:
+        pool.close()
 
 
 @pytest.fixture(scope="module")

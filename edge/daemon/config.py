@@ -142,9 +142,10 @@ class DaemonConfig:
     ``shutdown_drain_s``: at SIGTERM the pipeline processes what is queued for at most this long
     (what is left is counted and logged, and is in the recording), then the map and the outputs
     are written: keep it well below the unit's ``TimeoutStopSec``; ``measure_workers``: worker
-    processes for the breast-height measurement (0: in the pipeline thread; 1 puts it on a
-    second core, the map is the same); ``pose_keep_s``: pose samples older than this before the
-    newest measurement window are forgotten, so memory stays flat on a long drive."""
+    processes for each window's stem finding, camera association and breast-height measurement
+    (0: in the pipeline thread; 1 puts them on a second core, the map is the same);
+    ``pose_keep_s``: pose samples older than this before the newest measurement window are
+    forgotten, so memory stays flat on a long drive."""
 
     rig: str = ""
     output_dir: str = "/var/lib/edge"

@@ -258,6 +258,19 @@ class DetectionRequest:
     future: Future | None
     ready: FrameDetections | None
 
+    def done(self) -> bool:
+        """Whether ``result()`` returns without waiting for the detector thread."""
+        return self.future is None or self.future.done()
+
+    def shot(self) -> tuple[int, CameraCalibration | None] | None:
+        """(exposure time ns, calibration) of the frame whose detections ``result()`` gives,
+        known before them; None where there is no frame for the window."""
+        if self.frame is not None:
+            return self.frame.sensor_ns, self.frame.calibration
+        if self.ready is not None:
+            return self.ready.t_ns, self.ready.calibration
+        return None
+
     def result(self) -> FrameDetections | None:
         if self.future is None or self.frame is None:
             return self.ready

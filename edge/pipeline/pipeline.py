@@ -3,7 +3,12 @@ message, the same object in a replay and in the live daemon.
 
 LiDAR packets -> rotations -> deskewed scans (pose from GNSS/heading/IMU) -> windows -> stem
 candidates -> breast-height measurement with its uncertainty budget -> per-tree fusion. NMEA and
-Xbus messages feed the pose track. Stem candidates: with the camera path on, a window with a
+Xbus messages feed the pose track. The step from a window's points (near the stem heights, with
+their ground) and its frame's detections to the measured observations is
+edge.pipeline.window_stage's ``run_window``, run here or in worker processes
+(edge.pipeline.window_pool).
+
+Stem candidates: with the camera path on, a window with a
 frame within ``camera.max_frame_age_s`` of its mid time takes the stems its detections select
 (LiDAR-camera association) and the LiDAR-only finder's stems that no detection covers (outside
 the camera's view; inside it too unless ``camera.keep_lidar_in_view`` is false); a window
@@ -17,12 +22,13 @@ import logging
 import time
 from collections import Counter, deque
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from drivers.messages import (
     VELODYNE_DATA_PORT,
+    CameraCalibration,
     CameraFrame,
     LidarPacket,
     NmeaSentence,
@@ -31,18 +37,16 @@ from drivers.messages import (
 )
 from edge.errors import InputError
 from edge.fusion.treemap import TreeMap
-from edge.measure.stem import measure_stem
-from edge.measure.types import Rejection, StemObservation, StemPoints
-from edge.perception.association import CameraCandidate, CameraView, associate
-from edge.perception.camera_merge import lidar_outside_camera
+from edge.measure.types import Rejection, StemObservation
 from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
-from edge.perception.lidar_stems import find_stems
-from edge.pipeline.camera import CameraIntake, FrameDetections, load_detector
+from edge.perception.projection import CameraView
+from edge.pipeline.camera import CameraIntake, DetectionRequest, load_detector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
-from edge.pipeline.measure_pool import MeasurePool, Result
+from edge.pipeline.window_pool import WindowPool
+from edge.pipeline.window_stage import WindowJob, WindowResult, WindowSettings, run_window
 from edge.pose import PoseTrack, SiteFrame
 from edge.pose.time_offset import GyroLog
 from edge.rig import Rig
@@ -52,16 +56,18 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class _Pending:
-    """A window between its stem candidates and its fusion: the measurement's inputs (or the
-    Future of its results, with a pool) and what the window counts, applied when it is fused."""
+    """A window between its job and its fusion: what this process counted for it (applied when
+    it is fused, before the job's own counts), and the job's result or, with a pool, its
+    Future. With a pool, a job whose camera frame is still being detected waits here
+    (``job``, ``request``, ``view``) until the detections are in."""
 
     t_last_ns: int
     counters: Counter[str]
-    rejections: Counter[str]
-    points: list[StemPoints] = field(default_factory=list)
-    bias_cov: np.ndarray | None = None  # None: no candidates (nothing to measure or fuse)
-    future: Future[tuple[list[Result], float]] | None = None
-    results: list[Result] = field(default_factory=list)
+    result: WindowResult | None = None
+    future: Future[WindowResult] | None = None
+    job: WindowJob | None = None
+    request: DetectionRequest | None = None
+    view: CameraView | None = None
 
 
 class Pipeline:
@@ -80,9 +86,10 @@ class Pipeline:
         """``detector``: the camera path's stem detector (default: the ONNX model that
         ``config.camera.model`` names), used when ``config.camera.enabled``.
 
-        ``measure_workers`` > 0: breast-height measurement runs in that many worker processes
-        (edge.pipeline.measure_pool) while this one assembles the next windows; results are
-        fused in window order, so the map is the same as in-process (0). A window is then
+        ``measure_workers`` > 0: each window's stem finding, association and measurement
+        (``run_window``) run in that many worker processes (edge.pipeline.window_pool) while
+        this one reads, decodes and deskews the next windows; results are fused in window order,
+        so the map is the same as in-process (0). A window is then
         fused (``windows``, ``window_t_ns``, ``observations``, the counters) once its results
         are back: ``push`` and ``poll`` fold in what is ready, at most ``max_pending`` windows
         wait, and ``finish`` waits for all of them and stops the workers."""
@@ -108,7 +115,17 @@ class Pipeline:
         self.max_pending = max_pending
         self._assembled = 0  # windows the LiDAR intake completed (fused or not)
         self._pending: deque[_Pending] = deque()
-        self._pools = [MeasurePool(c.measure) for _ in range(measure_workers)]
+        self._sent = 0  # jobs submitted to the workers (round robin)
+        lidar = rig.lidar
+        self.settings = WindowSettings(
+            stems=c.stems, association=c.camera.association,
+            keep_lidar_in_view=c.camera.keep_lidar_in_view, measure=c.measure,
+            range_sigma_m=lidar.effective_range_sigma_m, angle_sigma_rad=c.pose.angle_sigma_rad,
+            extrinsic_sigma_xyz_m=lidar.sigma_xyz_m,
+            extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
+            gnss_bias_fraction=c.pose.gnss_bias_fraction,
+        )
+        self._pools = [WindowPool(self.settings) for _ in range(measure_workers)]
         #: with a pool, message counts wait for the next window (so a checkpoint's counters are
         #: those at that window's assembly, as without one)
         self._msg_counters: Counter[str] = Counter() if self._pools else self.counters
@@ -138,6 +155,7 @@ class Pipeline:
                 for window in windows:
                     self._process(window)
                 if self._pending:
+                    self._send(block=False)
                     self._collect(block_above=None)
             case LidarPacket():
                 self._msg_counters["lidar_position_packets"] += 1
@@ -155,6 +173,7 @@ class Pipeline:
         self.gnss.flush()
         for window in self.lidar.flush():
             self._process(window)
+        self._send(block=True)
         self._collect(block_above=0)
         if self._msg_counters is not self.counters:
             self.counters.update(self._msg_counters)
@@ -187,6 +206,7 @@ class Pipeline:
     def poll(self) -> int:
         """Fold the measurement results that are ready into the map, in window order (with a
         measurement pool; a no-op without); returns the windows folded. ``push`` polls too."""
+        self._send(block=False)
         return self._collect(block_above=None)
 
     def close(self) -> None:
@@ -209,19 +229,52 @@ class Pipeline:
             self.windows += 1
             self.window_t_ns = window.t_last_ns
             return
+        # an earlier window's detections first: the camera intake resolves requests in order
+        self._send(block=True)
         pending = self._prepare(window)
         if not self._pools:
-            if pending.points:
-                start = time.perf_counter()
-                pending.results = [measure_stem(p, self.config.measure) for p in pending.points]
-                self.timings["measure"] += time.perf_counter() - start
+            self._send_one(pending, block=True)
+            pending.result = run_window(pending.job, self.settings)
+            pending.job = None
             self._fuse(pending)
             return
-        if pending.points:
-            pending.future = self._pools[self._assembled % len(self._pools)].submit(pending.points)
-        pending.points = []
         self._pending.append(pending)
+        self._send(block=False)
         self._collect(block_above=self.max_pending)
+
+    def _send(self, block: bool) -> None:
+        """Submit the queued windows' jobs to the workers, in window order; a job whose frame
+        is still being detected waits (``block``: for the detections) and holds back those
+        after it."""
+        for pending in self._pending:
+            if pending.job is None:
+                continue
+            if not self._send_one(pending, block):
+                return
+            self._sent += 1
+            pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
+            pending.job = None
+
+    def _send_one(self, pending: _Pending, block: bool) -> bool:
+        """Complete the job of ``pending`` with its frame's detections (where the frame
+        decoded and had a pose); False where they are not in and ``block`` is false."""
+        request = pending.request
+        if request is None:
+            return True
+        if not block and not request.done():
+            return False
+        pending.request = None
+        frame = request.result()
+        if frame is None:
+            return True
+        if pending.view is None:
+            pending.counters["camera_frame_no_pose"] += 1
+            return True
+        assert pending.job is not None
+        pending.job = replace(pending.job, view=pending.view, detections=frame.detections,
+                              mask_scale=frame.scale)
+        pending.view = None
+        return True
 
     def _collect(self, block_above: int | None) -> int:
         """Fuse finished windows from the front of the queue; with ``block_above``, wait for
@@ -229,14 +282,17 @@ class Pipeline:
         done = 0
         while self._pending:
             head = self._pending[0]
+            if head.job is not None:  # not sent yet: its frame's detections are not in
+                if block_above is None or len(self._pending) <= block_above:
+                    break
+                self._send(block=True)
             if head.future is not None:
                 must = block_above is not None and len(self._pending) > block_above
                 if not must and not head.future.done():
                     break
                 start = time.perf_counter()
-                head.results, seconds = head.future.result()
-                self.timings["measure_wait"] += time.perf_counter() - start
-                self.timings["measure"] += seconds
+                head.result = head.future.result()
+                self.timings["worker_wait"] += time.perf_counter() - start
                 head.future = None
             self._pending.popleft()
             self._fuse(head)
@@ -244,79 +300,46 @@ class Pipeline:
         return done
 
     def _prepare(self, window: Window) -> _Pending:
-        """A window's stem candidates (LiDAR finder, camera association) as the measurement's
-        inputs. What the window counts goes into the pending entry, applied when it is fused."""
+        """A window's job for ``run_window``: its points near the stem heights with their ground
+        (from this process's ground map), the pose at its mid time and, where it has a camera
+        frame, the camera's view at the frame (its detections are added when they are in:
+        ``_send_one``). What this process counts for the window goes into the pending entry,
+        applied when it is fused."""
         counters: Counter[str] = Counter()
-        rejections: Counter[str] = Counter()
         if self._msg_counters is not self.counters:
             counters.update(self._msg_counters)
             self._msg_counters.clear()
-        pending = _Pending(window.t_last_ns, counters, rejections)
         # the window's frame is decoded and detected on the detector thread meanwhile
         request = self.camera.request(window.t_mid_ns) if self.camera is not None else None
         start = time.perf_counter()
-        gz = self.ground.heights(window.xyz[:, 0], window.xyz[:, 1])
-        candidates = find_stems(window.xyz, window.sensor_xyz, gz, self.config.stems, rejections)
-        self.timings["stems"] += time.perf_counter() - start
-        image: list[CameraCandidate] = []
-        frame = request.result() if request is not None else None
-        view = self._camera_view(frame, counters) if frame is not None else None
-        if view is not None:
-            start = time.perf_counter()
-            a = self.config.camera.association
-            image = associate(window.xyz, window.sensor_xyz, gz, view, frame.detections, a,
-                              rejections, mask_scale=frame.scale, lidar_stems=candidates,
-                              stem_config=self.config.stems)
-            candidates = lidar_outside_camera(
-                view, image, candidates, a,
-                keep_in_view=self.config.camera.keep_lidar_in_view, counters=counters,
-            )
-            self.timings["association"] += time.perf_counter() - start
-            counters["windows_camera"] += 1
-        else:
-            counters["windows_lidar_only"] += 1
-        counters["candidates"] += len(candidates) + len(image)
-        counters["candidates_lidar"] += len(candidates)
-        counters["candidates_camera"] += len(image)
-        if not candidates and not image:
-            return pending
+        # the finder and the association never look at the other points (ground, crowns,
+        # points over unknown ground): a subset in the same order gives the same candidates
+        keep, gz = self.ground.heights_in_span(window.xyz, *self.settings.height_span_m())
         pose = self.track.at(np.array([window.t_mid_ns]))
-        cov = pose.cov_en[0]
-        pending.bias_cov = cov * self.config.pose.gnss_bias_fraction
-        lidar = self.rig.lidar
-        rpy_sigma = tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg))
-        for cand in [*candidates, *image]:
-            from_camera = isinstance(cand, CameraCandidate)
-            pending.points.append(StemPoints(
-                t_ns=window.t_mid_ns,
-                xyz=window.xyz[cand.index],
-                sensor_xyz=window.sensor_xyz[cand.index],
-                ground_z=cand.ground_z,
-                pose_cov_en=cov,
-                pose_bias_cov_en=pending.bias_cov,
-                heading_sigma_rad=float(pose.heading_sigma_rad[0]),
-                range_sigma_m=lidar.effective_range_sigma_m,
-                angle_sigma_rad=self.config.pose.angle_sigma_rad,
-                extrinsic_sigma_xyz_m=lidar.sigma_xyz_m,
-                extrinsic_sigma_rpy_rad=rpy_sigma,
-                seg_uncertainty=cand.seg_uncertainty if from_camera else 0.0,
-                detection_score=cand.detection_score if from_camera else 1.0,
-                box_size_px=cand.box_size_px if from_camera else None,
-                source="camera" if from_camera else "lidar",
-                sweep=window.sweep[cand.index],
-            ))
-        return pending
+        job = WindowJob(window.t_mid_ns, window.xyz[keep], window.sensor_xyz[keep],
+                        window.sweep[keep], gz, pose.cov_en[0], float(pose.heading_sigma_rad[0]))
+        # the view from the pose track as it is now (the frame's time and calibration are
+        # known before its detections)
+        view = None
+        if request is not None and (shot := request.shot()) is not None:
+            view = self._camera_view(*shot)
+        self.timings["prepare"] += time.perf_counter() - start
+        return _Pending(window.t_last_ns, counters, job=job, request=request, view=view)
 
     def _fuse(self, pending: _Pending) -> None:
-        """One window into the map: its counts, its measurements' rejections and observations."""
+        """One window into the map: its counts, its rejections and its observations."""
         self.windows += 1
         self.window_t_ns = pending.t_last_ns
+        done = pending.result
+        assert done is not None
         self.counters.update(pending.counters)
-        self.rejections.update(pending.rejections)
-        if pending.bias_cov is None:
+        self.counters.update(done.counters)
+        self.rejections.update(done.rejections)
+        self.timings.update(done.seconds)
+        if done.bias_cov is None:
             return
         found: list[StemObservation] = []
-        for result in pending.results:
+        for result in done.results:
             if isinstance(result, Rejection):
                 self.rejections[result.reason] += 1
             else:
@@ -324,21 +347,20 @@ class Pipeline:
         start = time.perf_counter()
         self.observations += found
         self.counters["observations"] += len(found)
-        self.tree_map.update(found, pending.bias_cov)
+        self.tree_map.update(found, done.bias_cov)
         self.timings["fusion"] += time.perf_counter() - start
 
-    def _camera_view(
-        self, frame: FrameDetections, counters: Counter[str]
-    ) -> CameraView | None:
-        """The camera's pose in the site frame at the frame's exposure middle; None (counted as
-        ``camera_frame_no_pose``) where the pose track does not cover it."""
-        pose = self.track.at(np.array([frame.t_ns]))
+    def _camera_view(self, t_ns: int, calibration: CameraCalibration | None
+                     ) -> CameraView | None:
+        """The camera's pose in the site frame at a frame's exposure middle ``t_ns``; None where
+        the pose track does not cover it (counted as ``camera_frame_no_pose`` where the frame
+        decodes)."""
+        pose = self.track.at(np.array([t_ns]))
         if not pose.valid[0]:
-            counters["camera_frame_no_pose"] += 1
             return None
         cam = self.rig.camera
         assert cam is not None  # checked when the camera path was built
         return CameraView.from_poses(
-            frame.t_ns, pose.R_site_base[0], pose.p_site_base[0], cam.rotation(),
-            np.asarray(cam.xyz, float), frame.calibration or cam.calibration(),
+            t_ns, pose.R_site_base[0], pose.p_site_base[0], cam.rotation(),
+            np.asarray(cam.xyz, float), calibration or cam.calibration(),
         )

@@ -101,8 +101,9 @@ def run_replay(
     config) resumes from it unless ``fresh`` (see edge.pipeline.checkpoint). DIR/trees.mcap gets
     the Foxglove scene of the map once per second of data and at the end.
 
-    ``measure_workers``: worker processes for the breast-height measurement (None: one where
-    the machine has more than one CPU; 0: in-process); the map is the same either way."""
+    ``measure_workers``: worker processes for the window stage (stem finding, association,
+    breast-height measurement; None: one where the machine has more than one CPU; 0:
+    in-process); the map is the same either way."""
     recording, out = Path(recording), Path(out_dir)
     config = config or EdgeConfig()
     if unit is not None:

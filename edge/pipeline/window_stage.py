@@ -1,0 +1,155 @@
+"""A window's stem candidates and their measurement: the pure part of the pipeline's step per
+LiDAR window, from the window's points (near the ground's stem heights, each with its ground
+height) and the camera frame's detections to the measured observations.
+
+``run_window`` is what the pipeline runs for each window: in-process, or in a worker process
+(edge.pipeline.window_pool) while the pipeline's own process reads, decodes and deskews the next
+windows. It depends only on its ``WindowJob`` and the run's ``WindowSettings``, so both places
+give the same result bit for bit. Nothing here imports the camera decoder or the detector: a
+worker loads the stem finder, the association and the measurement only.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edge.measure.config import MeasureConfig
+from edge.measure.stem import measure_stem
+from edge.measure.types import Rejection, StemObservation, StemPoints
+from edge.perception.association import AssociationConfig, CameraCandidate, associate
+from edge.perception.camera_merge import lidar_outside_camera
+from edge.perception.detection import Detection
+from edge.perception.lidar_stems import LidarStemConfig, find_stems
+from edge.perception.projection import CameraView
+
+Result = StemObservation | Rejection
+
+
+@dataclass(frozen=True)
+class WindowSettings:
+    """What every window of a run is processed with: the stem finder's, the association's and
+    the measurement's configs, and the LiDAR's noise terms (from the rig: range sigma m, beam
+    angle sigma rad, extrinsic sigmas m / rad) that each candidate carries into its budget;
+    ``gnss_bias_fraction``: the share of the pose covariance treated as a common bias."""
+
+    stems: LidarStemConfig
+    association: AssociationConfig
+    keep_lidar_in_view: bool
+    measure: MeasureConfig
+    range_sigma_m: float
+    angle_sigma_rad: float
+    extrinsic_sigma_xyz_m: tuple[float, float, float]
+    extrinsic_sigma_rpy_rad: tuple[float, float, float]
+    gnss_bias_fraction: float
+
+    def height_span_m(self) -> tuple[float, float]:
+        """(low, high) m above the ground: every band and column the finder and the
+        association select points from lies within it."""
+        s, a = self.stems, self.association
+        return (min(s.band_low_m, s.column_low_m, a.band_low_m, a.column_low_m),
+                max(s.band_high_m, s.column_high_m, a.band_high_m, a.column_high_m))
+
+
+@dataclass(frozen=True)
+class WindowJob:
+    """One window: its points near the stem heights (site ENU m, (N, 3)), the LiDAR origin at
+    each point's firing (N, 3), each point's sweep within the window (N,) and the ground under
+    it (N,) m; the base pose's horizontal covariance (2, 2) m^2 and heading sigma (rad) at the
+    window's mid time ``t_mid_ns``; and, where the window has a camera frame with a pose, the
+    camera's view and the frame's detections (boxes in original pixels, masks at
+    1/``mask_scale``)."""
+
+    t_mid_ns: int
+    xyz: np.ndarray
+    sensor_xyz: np.ndarray
+    sweep: np.ndarray
+    ground_z: np.ndarray
+    pose_cov_en: np.ndarray
+    heading_sigma_rad: float
+    view: CameraView | None = None
+    detections: list[Detection] = field(default_factory=list)
+    mask_scale: int = 1
+
+
+@dataclass
+class WindowResult:
+    """What a window gives: its counts and rejections by reason (the stem finder's, the
+    association's, then the measurement's), the measurement results in candidate order, the
+    GNSS bias covariance its observations share (None: the window had no candidates), and the
+    seconds of each part (``stems``, ``association``, ``measure``)."""
+
+    counters: Counter[str]
+    rejections: Counter[str]
+    results: list[Result]
+    bias_cov: np.ndarray | None
+    seconds: Counter[str]
+
+
+def run_window(job: WindowJob, settings: WindowSettings) -> WindowResult:
+    """The window's stem candidates (LiDAR finder, camera association), measured."""
+    counters: Counter[str] = Counter()
+    rejections: Counter[str] = Counter()
+    seconds: Counter[str] = Counter()
+    points = stem_points(job, settings, counters, rejections, seconds)
+    if not points:
+        return WindowResult(counters, rejections, [], None, seconds)
+    start = time.perf_counter()
+    results = [measure_stem(p, settings.measure) for p in points]
+    seconds["measure"] += time.perf_counter() - start
+    return WindowResult(counters, rejections, results, points[0].pose_bias_cov_en, seconds)
+
+
+def stem_points(
+    job: WindowJob, settings: WindowSettings, counters: Counter[str], rejections: Counter[str],
+    seconds: Counter[str],
+) -> list[StemPoints]:
+    """The measurement's inputs: the LiDAR-only finder's stems and, with a camera view, the
+    stems its detections select plus the finder's that no detection covers (see
+    edge.perception.camera_merge). Counts go into ``counters`` and ``rejections``."""
+    start = time.perf_counter()
+    candidates = find_stems(job.xyz, job.sensor_xyz, job.ground_z, settings.stems, rejections)
+    seconds["stems"] += time.perf_counter() - start
+    image: list[CameraCandidate] = []
+    if job.view is not None:
+        start = time.perf_counter()
+        a = settings.association
+        image = associate(job.xyz, job.sensor_xyz, job.ground_z, job.view, job.detections, a,
+                          rejections, mask_scale=job.mask_scale, lidar_stems=candidates,
+                          stem_config=settings.stems)
+        candidates = lidar_outside_camera(job.view, image, candidates, a,
+                                          keep_in_view=settings.keep_lidar_in_view,
+                                          counters=counters)
+        seconds["association"] += time.perf_counter() - start
+        counters["windows_camera"] += 1
+    else:
+        counters["windows_lidar_only"] += 1
+    counters["candidates"] += len(candidates) + len(image)
+    counters["candidates_lidar"] += len(candidates)
+    counters["candidates_camera"] += len(image)
+    bias_cov = job.pose_cov_en * settings.gnss_bias_fraction
+    points = []
+    for cand in [*candidates, *image]:
+        from_camera = isinstance(cand, CameraCandidate)
+        points.append(StemPoints(
+            t_ns=job.t_mid_ns,
+            xyz=job.xyz[cand.index],
+            sensor_xyz=job.sensor_xyz[cand.index],
+            ground_z=cand.ground_z,
+            pose_cov_en=job.pose_cov_en,
+            pose_bias_cov_en=bias_cov,
+            heading_sigma_rad=job.heading_sigma_rad,
+            range_sigma_m=settings.range_sigma_m,
+            angle_sigma_rad=settings.angle_sigma_rad,
+            extrinsic_sigma_xyz_m=settings.extrinsic_sigma_xyz_m,
+            extrinsic_sigma_rpy_rad=settings.extrinsic_sigma_rpy_rad,
+            seg_uncertainty=cand.seg_uncertainty if from_camera else 0.0,
+            detection_score=cand.detection_score if from_camera else 1.0,
+            box_size_px=cand.box_size_px if from_camera else None,
+            source="camera" if from_camera else "lidar",
+            sweep=job.sweep[cand.index],
+        ))
+    return points
