@@ -173,7 +173,6 @@ class Pipeline:
         self.gnss.flush()
         for window in self.lidar.flush():
             self._process(window)
-        self._send(block=True)
         self._collect(block_above=0)
         if self._msg_counters is not self.counters:
             self.counters.update(self._msg_counters)
@@ -229,31 +228,45 @@ class Pipeline:
             self.windows += 1
             self.window_t_ns = window.t_last_ns
             return
-        # an earlier window's detections first: the camera intake resolves requests in order
-        self._send(block=True)
+        # the earlier windows' detections first: the camera intake resolves requests in order
+        for earlier in self._pending:
+            self._send_one(earlier, block=True)
         pending = self._prepare(window)
         if not self._pools:
-            self._send_one(pending, block=True)
-            pending.result = run_window(pending.job, self.settings)
-            pending.job = None
+            self._run_here(pending)
             self._fuse(pending)
             return
         self._pending.append(pending)
         self._send(block=False)
         self._collect(block_above=self.max_pending)
 
+    #: jobs in a worker's pipe or in progress at most: the others wait here, so that this
+    #: process can take them itself when the workers fall behind (``_collect``)
+    IN_FLIGHT_PER_WORKER = 2
+
     def _send(self, block: bool) -> None:
-        """Submit the queued windows' jobs to the workers, in window order; a job whose frame
-        is still being detected waits (``block``: for the detections) and holds back those
-        after it."""
+        """Submit the queued windows' jobs to the workers, in window order, while fewer than
+        ``IN_FLIGHT_PER_WORKER`` per worker are in flight; a job whose frame is still being
+        detected waits (``block``: for the detections) and holds back those after it."""
+        in_flight = sum(p.future is not None and not p.future.done() for p in self._pending)
         for pending in self._pending:
             if pending.job is None:
                 continue
+            if in_flight >= self.IN_FLIGHT_PER_WORKER * len(self._pools):
+                return
             if not self._send_one(pending, block):
                 return
             self._sent += 1
             pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
             pending.job = None
+            in_flight += 1
+
+    def _run_here(self, pending: _Pending) -> None:
+        """Run a window's job in this process, its detections first (only the newest window's
+        can be outstanding: ``_process`` resolves the others before it asks for a frame)."""
+        self._send_one(pending, block=True)
+        pending.result = run_window(pending.job, self.settings)
+        pending.job = None
 
     def _send_one(self, pending: _Pending, block: bool) -> bool:
         """Complete the job of ``pending`` with its frame's detections (where the frame
@@ -282,14 +295,18 @@ class Pipeline:
         done = 0
         while self._pending:
             head = self._pending[0]
-            if head.job is not None:  # not sent yet: its frame's detections are not in
-                if block_above is None or len(self._pending) <= block_above:
+            must = block_above is not None and len(self._pending) > block_above
+            if head.result is None and (head.future is None or not head.future.done()):
+                if not must:
                     break
-                self._send(block=True)
+                # rather than wait for the workers, take the newest job not sent yet (the
+                # workers go on with theirs; the results are the same wherever a job runs)
+                unsent = [p for p in self._pending if p.job is not None]
+                if unsent:
+                    self._run_here(unsent[-1])
+                    self._send(block=False)
+                    continue
             if head.future is not None:
-                must = block_above is not None and len(self._pending) > block_above
-                if not must and not head.future.done():
-                    break
                 start = time.perf_counter()
                 head.result = head.future.result()
                 self.timings["worker_wait"] += time.perf_counter() - start
