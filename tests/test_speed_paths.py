@@ -1,7 +1,8 @@
 """The fast paths of the replay give exactly what the straightforward code gives: the direct CDR
 decoder vs mcap_ros2's dynamic one, the chunk parser vs mcap's, the vectorised ground map vs a
 per-cell reference, the deskew's shared pose query vs ``PoseTrack.at``, and the window stage in a
-worker process vs in-process (the whole pipeline, byte-identical inventory and counters)."""
+worker process, or in parts here and there, vs in-process (the whole pipeline, byte-identical
+inventory and counters)."""
 
 from __future__ import annotations
 
@@ -24,14 +25,16 @@ from edge.measure.config import MeasureConfig
 from edge.perception.association import AssociationConfig
 from edge.perception.ground import GroundConfig, GroundMap
 from edge.perception.lidar_stems import LidarStemConfig
-from edge.pipeline.run import run_replay
+from edge.pipeline.pipeline import Pipeline
+from edge.pipeline.run import rig_of, run_replay
 from edge.pipeline.window_pool import WindowPool, WindowWorkerError
-from edge.pipeline.window_stage import WindowJob, WindowSettings, run_window
+from edge.pipeline.window_stage import WindowJob, WindowSettings, merge_parts, run_window
 from edge.pose import PoseTrack, lidar_to_site
 from edge.pose.deskew import deskew
 from edge.recording import Recorder, fastcdr, layout
 from edge.recording import schemas as s
 from edge.recording.reader import RecordingReader
+from edge.recording.replay import iter_raw
 from edge.rig import GnssRig, Mount
 from edge.sim.run import SimConfig, simulate
 
@@ -279,9 +282,7 @@ def test_the_worker_runs_windows_exactly_as_in_process(start) -> None:
             pool.submit(bad).result(timeout=120)
         assert pool.submit(jobs[0]).result(timeout=120).counters  # still serving
     want = [run_window(job, settings) for job in jobs]
-    # every field, every float (the seconds excepted: they are the worker's own)
-    assert repr([(w.counters, w.rejections, w.results, w.bias_cov) for w in got]) == repr(
-        [(w.counters, w.rejections, w.results, w.bias_cov) for w in want])
+    assert [_comparable(w) for w in got] == [_comparable(w) for w in want]
     assert sum(type(r).__name__ == "StemObservation" for w in want for r in w.results) >= 3
 
 
@@ -318,6 +319,43 @@ def test_a_replay_with_the_worker_is_byte_identical_to_one_in_process(recording,
         assert json.dumps(reports[0][key]) == json.dumps(reports[1][key]), key
     assert reports[1]["timings_s"]["measure"]["total"] > 0
     assert Counter(reports[1]["pipeline"]["counters"])["observations"] > 0
+
+
+def _comparable(w) -> str:
+    """Every field of a WindowResult, every float, but the seconds (they are timings)."""
+    return repr((w.counters, w.rejections, w.results, w.bias_cov))
+
+
+def test_a_window_measured_in_parts_is_the_window_measured_whole() -> None:
+    stems = _jobs(6)  # one stem a job, far apart: one window of six stems
+    job = WindowJob(stems[0].t_mid_ns, *(np.concatenate([getattr(j, f) for j in stems])
+                                         for f in ("xyz", "sensor_xyz", "sweep", "ground_z")),
+                    stems[0].pose_cov_en, stems[0].heading_sigma_rad)
+    settings = _settings()
+    whole = run_window(job, settings)
+    assert len(whole.results) >= 5
+    for n in (2, 3, 7):  # 7: more parts than candidates, some parts empty
+        parts = [run_window(dataclasses.replace(job, part=(k, n)), settings) for k in range(n)]
+        assert [len(p.results) for p in parts] != [len(whole.results)] + [0] * (n - 1)
+        assert _comparable(merge_parts(parts)) == _comparable(whole)
+        assert merge_parts(parts).seconds["stems"] == parts[0].seconds["stems"]
+
+
+def test_windows_split_between_this_process_and_the_worker_give_the_same_map(recording):
+    def replay(**kwargs) -> Pipeline:
+        pipeline = Pipeline(rig_of(recording), **kwargs)
+        for msg in iter_raw(recording):
+            pipeline.push(msg)
+        pipeline.finish()
+        return pipeline
+
+    inline, split = replay(), replay(measure_workers=1, split_windows=True)
+    # pushed as fast as it goes, every window finds the worker idle: it is measured in parts
+    assert split.windows_split == split.windows == inline.windows > 10
+    assert (split.counters, split.rejections) == (inline.counters, inline.rejections)
+    assert repr(split.observations) == repr(inline.observations)
+    assert repr(split.tree_map.trees()) == repr(inline.tree_map.trees())
+    assert inline.counters["observations"] > 10
 
 
 # -- stem finder --------------------------------------------------------------------------------

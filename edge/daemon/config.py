@@ -144,6 +144,9 @@ class DaemonConfig:
     are written: keep it well below the unit's ``TimeoutStopSec``; ``measure_workers``: worker
     processes for each window's stem finding, camera association and breast-height measurement
     (0: in the pipeline thread; 1 puts them on a second core, the map is the same);
+    ``split_windows``: a window that finds the workers idle is measured in parts at once, one in
+    the pipeline thread and one per worker (lower latency, the same map; see
+    edge.pipeline.Pipeline);
     ``pose_keep_s``: pose samples older than this before the newest measurement window are
     forgotten, so memory stays flat on a long drive."""
 
@@ -152,6 +155,7 @@ class DaemonConfig:
     resume: bool = True
     shutdown_drain_s: float = 45.0
     measure_workers: int = 1
+    split_windows: bool = True
     pose_keep_s: float = 30.0
     lidar: LidarSourceConfig = field(default_factory=LidarSourceConfig)
     gnss: SerialPortConfig = field(default_factory=SerialPortConfig)

@@ -142,7 +142,8 @@ class Daemon:
         unit = self.config.fusion.unit_id
         site_name = self.config.site.name
         pipeline = Pipeline(self.rig, self.config, site_origin=self.config.site.origin,
-                            measure_workers=dc.measure_workers)
+                            measure_workers=dc.measure_workers,
+                            split_windows=dc.split_windows)
         self.worker = PipelineWorker(
             pipeline,
             self.queue,

@@ -46,7 +46,13 @@ from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
 from edge.pipeline.window_pool import WindowPool
-from edge.pipeline.window_stage import WindowJob, WindowResult, WindowSettings, run_window
+from edge.pipeline.window_stage import (
+    WindowJob,
+    WindowResult,
+    WindowSettings,
+    merge_parts,
+    run_window,
+)
 from edge.pose import PoseTrack, SiteFrame
 from edge.pose.time_offset import GyroLog
 from edge.rig import Rig
@@ -82,6 +88,7 @@ class Pipeline:
         detector: Detector | None = None,
         measure_workers: int = 0,
         max_pending: int = 4,
+        split_windows: bool = False,
     ) -> None:
         """``detector``: the camera path's stem detector (default: the ONNX model that
         ``config.camera.model`` names), used when ``config.camera.enabled``.
@@ -92,7 +99,13 @@ class Pipeline:
         so the map is the same as in-process (0). A window is then
         fused (``windows``, ``window_t_ns``, ``observations``, the counters) once its results
         are back: ``push`` and ``poll`` fold in what is ready, at most ``max_pending`` windows
-        wait, and ``finish`` waits for all of them and stops the workers."""
+        wait, and ``finish`` waits for all of them and stops the workers.
+
+        ``split_windows`` (with workers): a window that comes while none is waiting is not
+        queued but measured at once in parts, one in this process and one in each worker
+        (``WindowJob.part``; every part finds the window's stems): about 1/(1 + workers) of the
+        measurement's latency for the stem finding's CPU once more per part, the same map.
+        For the live daemon, whose cores are mostly idle; a replay keeps them busy without."""
         self.rig = rig
         self.config = config or EdgeConfig()
         c = self.config
@@ -113,6 +126,8 @@ class Pipeline:
         self.window_t_ns: int | None = None
         self.resume_windows = 0
         self.max_pending = max_pending
+        self.split_windows = split_windows
+        self.windows_split = 0  # windows measured in parts (``split_windows``)
         self._assembled = 0  # windows the LiDAR intake completed (fused or not)
         self._pending: deque[_Pending] = deque()
         self._sent = 0  # jobs submitted to the workers (round robin)
@@ -237,6 +252,8 @@ class Pipeline:
             self._fuse(pending)
             return
         self._pending.append(pending)
+        if self.split_windows and len(self._pending) == 1:
+            self._run_split(pending)
         self._send(block=False)
         self._collect(block_above=self.max_pending)
 
@@ -267,6 +284,21 @@ class Pipeline:
         self._send_one(pending, block=True)
         pending.result = run_window(pending.job, self.settings)
         pending.job = None
+
+    def _run_split(self, pending: _Pending) -> None:
+        """Run a window's job in parts, the first here while the workers run the others (none
+        of them has another job: nothing else is waiting), and join their results."""
+        self._send_one(pending, block=True)
+        job, pending.job = pending.job, None
+        assert job is not None
+        n = 1 + len(self._pools)
+        futures = [pool.submit(replace(job, part=(k, n))) for k, pool in enumerate(self._pools, 1)]
+        here = run_window(replace(job, part=(0, n)), self.settings)
+        start = time.perf_counter()
+        parts = [here, *(f.result() for f in futures)]
+        self.timings["worker_wait"] += time.perf_counter() - start
+        pending.result = merge_parts(parts)
+        self.windows_split += 1
 
     def _send_one(self, pending: _Pending, block: bool) -> bool:
         """Complete the job of ``pending`` with its frame's detections (where the frame

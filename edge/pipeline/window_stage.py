@@ -61,7 +61,8 @@ class WindowJob:
     it (N,) m; the base pose's horizontal covariance (2, 2) m^2 and heading sigma (rad) at the
     window's mid time ``t_mid_ns``; and, where the window has a camera frame with a pose, the
     camera's view and the frame's detections (boxes in original pixels, masks at
-    1/``mask_scale``)."""
+    1/``mask_scale``). ``part`` (k, n): measure only the k-th of n consecutive parts of the
+    window's candidates (every part finds them all; ``merge_parts`` joins the parts' results)."""
 
     t_mid_ns: int
     xyz: np.ndarray
@@ -73,6 +74,7 @@ class WindowJob:
     view: CameraView | None = None
     detections: list[Detection] = field(default_factory=list)
     mask_scale: int = 1
+    part: tuple[int, int] = (0, 1)
 
 
 @dataclass
@@ -97,10 +99,24 @@ def run_window(job: WindowJob, settings: WindowSettings) -> WindowResult:
     points = stem_points(job, settings, counters, rejections, seconds)
     if not points:
         return WindowResult(counters, rejections, [], None, seconds)
+    k, n = job.part
     start = time.perf_counter()
-    results = [measure_stem(p, settings.measure) for p in points]
+    results = [measure_stem(p, settings.measure)
+               for p in points[len(points) * k // n:len(points) * (k + 1) // n]]
     seconds["measure"] += time.perf_counter() - start
     return WindowResult(counters, rejections, results, points[0].pose_bias_cov_en, seconds)
+
+
+def merge_parts(parts: list[WindowResult]) -> WindowResult:
+    """The whole window's result from those of its parts 0..n-1 (``WindowJob.part``), in order:
+    the counts, rejections and stem-finding seconds of the first (every part finds the same
+    candidates), every part's measurements and measurement seconds."""
+    first = parts[0]
+    seconds = Counter(first.seconds)
+    for part in parts[1:]:
+        seconds["measure"] += part.seconds["measure"]
+    return WindowResult(first.counters, first.rejections,
+                        [r for part in parts for r in part.results], first.bias_cov, seconds)
 
 
 def stem_points(
