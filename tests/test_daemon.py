@@ -88,6 +88,19 @@ def test_closed_queue_drains_then_raises():
         q.get(0)
 
 
+def test_get_all_takes_every_queued_message_in_order_and_frees_the_bounds():
+    q = KindQueue("recorder", {"lidar": 3})
+    assert q.get_all(0) == []
+    sent = [lidar(0), frame(1), lidar(1), lidar(2)]
+    assert all(q.push(m) for m in sent) and not q.push(lidar(3))  # lidar at its bound
+    assert q.get_all(0) == sent and len(q) == 0 and q.depths() == {}
+    assert q.push(lidar(4))  # room again
+    q.close()
+    assert q.get_all(0) == [lidar(4)]
+    with pytest.raises(QueueClosed):
+        q.get_all(0)
+
+
 def test_consumer_wakes_on_push_from_another_thread():
     q = KindQueue("pipeline", {"xbus": 10})
     msg = XbusMessage(T0, T0, b"\xfa")

@@ -130,6 +130,23 @@ class KindQueue:
             self._depth[kind] -= 1
             return msg
 
+    def get_all(self, timeout_s: float | None = None) -> list[RawMessage]:
+        """Every queued message, oldest first, once there is one; [] after ``timeout_s`` without
+        one; QueueClosed once closed and empty. One wake-up for a batch: for a consumer that
+        need not see each message the moment it comes (the recorder)."""
+        with self._cond:
+            if not self._items:
+                if self._closed:
+                    raise QueueClosed(self.name)
+                self._cond.wait(timeout_s)
+                if not self._items:
+                    if self._closed:
+                        raise QueueClosed(self.name)
+                    return []
+            items, self._items = self._items, deque()
+            self._depth.clear()
+            return [msg for _, msg in items]
+
     def close(self) -> None:
         """No more pushes (they are counted as dropped); ``get`` drains what is queued."""
         with self._cond:

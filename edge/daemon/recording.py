@@ -8,8 +8,8 @@ space of the file system is read (``shutil.disk_usage``); below ``min_free_bytes
 is closed and recording stops (one ERROR line); once the free space is back above the floor plus
 ``resume_margin_bytes`` it resumes in a new file (one INFO line). Processing never waits on the
 recorder: messages reach it through a bounded queue, and what does not fit is counted as
-``not_recorded``. When the streams go quiet (nothing for 0.5 s) the open chunk is handed to the
-OS, so an idle recorder that is killed loses nothing.
+``not_recorded``; it takes them in batches, every ``BATCH_S``. When the streams go quiet (nothing
+for 0.5 s) the open chunk is handed to the OS, so an idle recorder that is killed loses nothing.
 """
 
 from __future__ import annotations
@@ -31,6 +31,11 @@ from edge.recording.recorder import Recorder
 log = logging.getLogger(__name__)
 
 FreeBytes = Callable[[Path], int]
+
+#: the recorder thread takes what came in the last BATCH_S seconds at once: woken for every
+#: message it spent twice the CPU of the recording itself on the wake-ups (and so did the
+#: threads that queue the messages)
+BATCH_S = 0.05
 
 
 def _free_bytes(path: Path) -> int:
@@ -122,30 +127,34 @@ class RotatingRecorder:
     def _run(self) -> None:
         while True:
             try:
-                msg = self.queue.get(timeout_s=0.5)
+                batch = self.queue.get_all(timeout_s=0.5)
             except QueueClosed:
                 return
             self._check_disk()
-            if msg is None:  # the streams went quiet for 0.5 s: hand the open chunk to the OS
+            if not batch:  # the streams went quiet for 0.5 s: hand the open chunk to the OS
                 self.flush()
                 continue
-            if self._recorder is None:
-                self.counters["not_recorded"] += 1
-                continue
-            try:
-                self._recorder.push(msg)
-                self.counters["recorded"] += 1
-                if self._recorder.bytes_written >= self.config.max_file_bytes:
-                    self.counters["rotations"] += 1
-                    self._close()
-                    self._open()
-            except (OSError, ValueError) as exc:
-                self.counters["write_errors"] += 1
-                self.counters["not_recorded"] += 1
-                log.error("recorder: write to %s failed (%s); recording stops", self.current_file,
-                          exc)
+            for msg in batch:
+                self._record(msg)
+            time.sleep(BATCH_S)
+
+    def _record(self, msg: RawMessage) -> None:
+        if self._recorder is None:
+            self.counters["not_recorded"] += 1
+            return
+        try:
+            self._recorder.push(msg)
+            self.counters["recorded"] += 1
+            if self._recorder.bytes_written >= self.config.max_file_bytes:
+                self.counters["rotations"] += 1
                 self._close()
-                self._stopped_for_disk = True
+                self._open()
+        except (OSError, ValueError) as exc:
+            self.counters["write_errors"] += 1
+            self.counters["not_recorded"] += 1
+            log.error("recorder: write to %s failed (%s); recording stops", self.current_file, exc)
+            self._close()
+            self._stopped_for_disk = True
 
     def _check_disk(self, force: bool = False) -> None:
         now = time.monotonic()
