@@ -118,14 +118,8 @@ class KindQueue:
         """The oldest message; None after ``timeout_s`` without one; QueueClosed once closed
         and empty."""
         with self._cond:
-            if not self._items:
-                if self._closed:
-                    raise QueueClosed(self.name)
-                self._cond.wait(timeout_s)
-                if not self._items:
-                    if self._closed:
-                        raise QueueClosed(self.name)
-                    return None
+            if not self._wait(timeout_s):
+                return None
             kind, msg = self._items.popleft()
             self._depth[kind] -= 1
             return msg
@@ -135,17 +129,24 @@ class KindQueue:
         one; QueueClosed once closed and empty. One wake-up for a batch: for a consumer that
         need not see each message the moment it comes (the recorder)."""
         with self._cond:
-            if not self._items:
-                if self._closed:
-                    raise QueueClosed(self.name)
-                self._cond.wait(timeout_s)
-                if not self._items:
-                    if self._closed:
-                        raise QueueClosed(self.name)
-                    return []
+            if not self._wait(timeout_s):
+                return []
             items, self._items = self._items, deque()
             self._depth.clear()
             return [msg for _, msg in items]
+
+    def _wait(self, timeout_s: float | None) -> bool:
+        """With the lock held: whether a message is queued, waiting up to ``timeout_s`` for one;
+        QueueClosed once closed and empty."""
+        if not self._items:
+            if self._closed:
+                raise QueueClosed(self.name)
+            self._cond.wait(timeout_s)
+            if not self._items:
+                if self._closed:
+                    raise QueueClosed(self.name)
+                return False
+        return True
 
     def close(self) -> None:
         """No more pushes (they are counted as dropped); ``get`` drains what is queued."""
