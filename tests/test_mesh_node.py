@@ -93,7 +93,11 @@ def test_bad_config_and_ids_are_input_errors(tmp_path):
         MeshNode(bad, "s/x", "u", ORIGIN)
 
 
-def test_flush_respects_the_rate_limit_unless_full(tmp_path):
+@pytest.mark.parametrize("uptime_s", [None, 5.0])  # 5.0: the box was booted 5 s ago
+def test_flush_respects_the_rate_limit_unless_full(tmp_path, monkeypatch, uptime_s):
+    if uptime_s is not None:  # the monotonic clock counts from the boot (Linux)
+        real, boot = time.monotonic, time.monotonic() - uptime_s
+        monkeypatch.setattr(time, "monotonic", lambda: real() - boot)
     rng = np.random.default_rng(3)
     trees, sp, sd, _ = unit_view(rng, forest(rng, 5), np.ones(5, bool), 0.03, 0.05, unit="r")
     cfg = MeshConfig(publish_interval_s=3600.0, full_refresh_s=3600.0)

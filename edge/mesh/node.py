@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
 from collections.abc import Sequence
@@ -94,9 +95,8 @@ class MeshNode:
             "skipped_own_trees": 0,
         }
         self._times: dict[str, int] = {}
-        self._last_full = 0.0
-        self._last_flush = 0.0
-        self._last_status = 0.0
+        # never yet (monotonic s): a box booted seconds ago publishes at once too
+        self._last_full = self._last_flush = self._last_status = -math.inf
         self._stop = threading.Event()
         zcfg = load_zenoh_config(config_path, overrides)
         try:
