@@ -358,6 +358,42 @@ def test_windows_split_between_this_process_and_the_worker_give_the_same_map(rec
     assert inline.counters["observations"] > 10
 
 
+def test_a_window_whose_stage_raises_is_skipped_and_counted_the_same_everywhere(
+        recording, monkeypatch, caplog):
+    """A failing window (here: every window with a candidate of a point count divisible by 5)
+    costs that window, counted and logged, whether it ran here, in a worker or in parts."""
+    import edge.pipeline.pipeline as pipeline_module
+    import edge.pipeline.window_stage as stage
+
+    def measure_or_fail(points, config):
+        if len(points.xyz) % 5 == 0:
+            raise FloatingPointError("a candidate this stage cannot measure")
+        return real(points, config)
+
+    real = stage.measure_stem
+    monkeypatch.setattr(stage, "measure_stem", measure_or_fail)
+    # the worker forked, so that it has the failing stage too
+    monkeypatch.setattr(pipeline_module, "WindowPool",
+                        lambda settings: WindowPool(settings, start="fork"))
+
+    def replay(**kwargs) -> Pipeline:
+        pipeline = Pipeline(rig_of(recording), **kwargs)
+        for msg in iter_raw(recording):
+            pipeline.push(msg)
+        pipeline.finish()
+        return pipeline
+
+    with caplog.at_level("ERROR", logger="edge.pipeline.pipeline"):
+        runs = [replay(), replay(measure_workers=1), replay(measure_workers=1, split_windows=True)]
+    failed = runs[0].counters["windows_failed"]
+    assert 0 < failed < runs[0].windows and runs[0].counters["observations"] > 5
+    assert sum("window stage failed (FloatingPointError" in r.getMessage()
+               for r in caplog.records) >= 3 * failed
+    for other in runs[1:]:
+        assert (other.counters, other.rejections) == (runs[0].counters, runs[0].rejections)
+        assert repr(other.tree_map.trees()) == repr(runs[0].tree_map.trees())
+
+
 # -- stem finder --------------------------------------------------------------------------------
 
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
@@ -45,7 +46,7 @@ from edge.pipeline.camera import CameraIntake, DetectionRequest, load_detector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
-from edge.pipeline.window_pool import WindowPool
+from edge.pipeline.window_pool import WindowPool, WindowWorkerError
 from edge.pipeline.window_stage import (
     WindowJob,
     WindowResult,
@@ -282,8 +283,9 @@ class Pipeline:
         """Run a window's job in this process, its detections first (only the newest window's
         can be outstanding: ``_process`` resolves the others before it asks for a frame)."""
         self._send_one(pending, block=True)
-        pending.result = run_window(pending.job, self.settings)
-        pending.job = None
+        job, pending.job = pending.job, None
+        assert job is not None
+        pending.result = self._result_of(pending, lambda: run_window(job, self.settings))
 
     def _run_split(self, pending: _Pending) -> None:
         """Run a window's job in parts, the first here while the workers run the others (none
@@ -293,12 +295,27 @@ class Pipeline:
         assert job is not None
         n = 1 + len(self._pools)
         futures = [pool.submit(replace(job, part=(k, n))) for k, pool in enumerate(self._pools, 1)]
-        here = run_window(replace(job, part=(0, n)), self.settings)
+        here = self._result_of(pending, lambda: run_window(replace(job, part=(0, n)),
+                                                           self.settings))
         start = time.perf_counter()
-        parts = [here, *(f.result() for f in futures)]
+        parts = [here, *(self._result_of(pending, f.result) for f in futures)]
         self.timings["worker_wait"] += time.perf_counter() - start
-        pending.result = merge_parts(parts)
+        failed = [p for p in parts if p.counters["windows_failed"]]
+        pending.result = failed[0] if failed else merge_parts(parts)
         self.windows_split += 1
+
+    def _result_of(self, pending: _Pending, result: Callable[[], WindowResult]) -> WindowResult:
+        """``result()``, the window stage's result for ``pending``; where the stage raised, the
+        window is logged and counted (``windows_failed``) and measures nothing, wherever it ran,
+        and the run goes on. A worker that is gone (WindowWorkerError) is raised."""
+        try:
+            return result()
+        except WindowWorkerError:
+            raise
+        except Exception as exc:
+            log.error("window ending at %d ns: the window stage failed (%s: %s); window skipped",
+                      pending.t_last_ns, type(exc).__name__, exc)
+            return WindowResult(Counter(windows_failed=1), Counter(), [], None, Counter())
 
     def _send_one(self, pending: _Pending, block: bool) -> bool:
         """Complete the job of ``pending`` with its frame's detections (where the frame
@@ -340,7 +357,7 @@ class Pipeline:
                     continue
             if head.future is not None:
                 start = time.perf_counter()
-                head.result = head.future.result()
+                head.result = self._result_of(head, head.future.result)
                 self.timings["worker_wait"] += time.perf_counter() - start
                 head.future = None
             self._pending.popleft()
