@@ -341,15 +341,18 @@ def test_a_window_measured_in_parts_is_the_window_measured_whole() -> None:
         assert merge_parts(parts).seconds["stems"] == parts[0].seconds["stems"]
 
 
-def test_windows_split_between_this_process_and_the_worker_give_the_same_map(recording):
-    def replay(**kwargs) -> Pipeline:
-        pipeline = Pipeline(rig_of(recording), **kwargs)
-        for msg in iter_raw(recording):
-            pipeline.push(msg)
-        pipeline.finish()
-        return pipeline
+def _pipeline_replay(recording: Path, **kwargs) -> Pipeline:
+    """Every message of ``recording`` pushed into a Pipeline(**kwargs) as fast as it goes."""
+    pipeline = Pipeline(rig_of(recording), **kwargs)
+    for msg in iter_raw(recording):
+        pipeline.push(msg)
+    pipeline.finish()
+    return pipeline
 
-    inline, split = replay(), replay(measure_workers=1, split_windows=True)
+
+def test_windows_split_between_this_process_and_the_worker_give_the_same_map(recording):
+    inline = _pipeline_replay(recording)
+    split = _pipeline_replay(recording, measure_workers=1, split_windows=True)
     # pushed as fast as it goes, every window finds the worker idle: it is measured in parts
     assert split.windows_split == split.windows == inline.windows > 10
     assert (split.counters, split.rejections) == (inline.counters, inline.rejections)
@@ -376,15 +379,9 @@ def test_a_window_whose_stage_raises_is_skipped_and_counted_the_same_everywhere(
     monkeypatch.setattr(pipeline_module, "WindowPool",
                         lambda settings: WindowPool(settings, start="fork"))
 
-    def replay(**kwargs) -> Pipeline:
-        pipeline = Pipeline(rig_of(recording), **kwargs)
-        for msg in iter_raw(recording):
-            pipeline.push(msg)
-        pipeline.finish()
-        return pipeline
-
     with caplog.at_level("ERROR", logger="edge.pipeline.pipeline"):
-        runs = [replay(), replay(measure_workers=1), replay(measure_workers=1, split_windows=True)]
+        runs = [_pipeline_replay(recording, **kwargs) for kwargs in
+                ({}, {"measure_workers": 1}, {"measure_workers": 1, "split_windows": True})]
     failed = runs[0].counters["windows_failed"]
     assert 0 < failed < runs[0].windows and runs[0].counters["observations"] > 5
     assert sum("window stage failed (FloatingPointError" in r.getMessage()
