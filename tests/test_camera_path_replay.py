@@ -19,8 +19,8 @@ from edge.outputs.evaluate import common_plane, read_truth
 from edge.outputs.inventory import read_inventory
 from edge.perception.detection import Detection
 from edge.pipeline.camera import DEFAULT_MODEL, REPO_ROOT, decode_frame
-from edge.pipeline.pipeline import Pipeline
 from edge.pipeline.run import rig_of, run_replay
+from edge.pipeline.window_queue import WindowQueue
 from edge.recording.replay import iter_raw
 from edge.sim.run import SimConfig, simulate
 
@@ -131,11 +131,11 @@ def test_camera_on_without_camera_images_is_an_input_error(tmp_path) -> None:
 def test_camera_windows_in_a_worker_or_taken_back_match_in_process(sim, tmp_path, monkeypatch,
                                                                    in_flight) -> None:
     """The window stage with its frame's detections gives the same map in the worker, in this
-    process after the worker fell behind (``Pipeline._collect`` takes the newest jobs not sent
+    process after the worker fell behind (``WindowQueue._collect`` takes the newest jobs not sent
     yet), and in-process; the camera intake's counters (one detection per frame, in order) too."""
     rec = sim / "recording.mcap"
     inline = run_replay(rec, tmp_path / "inline", camera=True, progress=False, measure_workers=0)
-    monkeypatch.setattr(Pipeline, "IN_FLIGHT_PER_WORKER", in_flight)
+    monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)
     pooled = run_replay(rec, tmp_path / "pooled", camera=True, progress=False, measure_workers=1)
     a = (tmp_path / "inline" / "inventory.csv").read_bytes()
     assert a == (tmp_path / "pooled" / "inventory.csv").read_bytes() and a.count(b"\n") > 3

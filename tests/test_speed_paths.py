@@ -354,7 +354,7 @@ def test_windows_split_between_this_process_and_the_worker_give_the_same_map(rec
     inline = _pipeline_replay(recording)
     split = _pipeline_replay(recording, measure_workers=1, split_windows=True)
     # pushed as fast as it goes, every window finds the worker idle: it is measured in parts
-    assert split.windows_split == split.windows == inline.windows > 10
+    assert split.window_queue.windows_split == split.windows == inline.windows > 10
     assert (split.counters, split.rejections) == (inline.counters, inline.rejections)
     assert repr(split.observations) == repr(inline.observations)
     assert repr(split.tree_map.trees()) == repr(inline.tree_map.trees())
@@ -365,7 +365,7 @@ def test_a_window_whose_stage_raises_is_skipped_and_counted_the_same_everywhere(
         recording, monkeypatch, caplog):
     """A failing window (here: every window with a candidate of a point count divisible by 5)
     costs that window, counted and logged, whether it ran here, in a worker or in parts."""
-    import edge.pipeline.pipeline as pipeline_module
+    import edge.pipeline.window_queue as queue_module
     import edge.pipeline.window_stage as stage
 
     def measure_or_fail(points, config):
@@ -376,10 +376,10 @@ def test_a_window_whose_stage_raises_is_skipped_and_counted_the_same_everywhere(
     real = stage.measure_stem
     monkeypatch.setattr(stage, "measure_stem", measure_or_fail)
     # the worker forked, so that it has the failing stage too
-    monkeypatch.setattr(pipeline_module, "WindowPool",
+    monkeypatch.setattr(queue_module, "WindowPool",
                         lambda settings: WindowPool(settings, start="fork"))
 
-    with caplog.at_level("ERROR", logger="edge.pipeline.pipeline"):
+    with caplog.at_level("ERROR", logger="edge.pipeline.window_queue"):
         runs = [_pipeline_replay(recording, **kwargs) for kwargs in
                 ({}, {"measure_workers": 1}, {"measure_workers": 1, "split_windows": True})]
     failed = runs[0].counters["windows_failed"]

@@ -6,7 +6,7 @@ candidates -> breast-height measurement with its uncertainty budget -> per-tree 
 Xbus messages feed the pose track. The step from a window's points (near the stem heights, with
 their ground) and its frame's detections to the measured observations is
 edge.pipeline.window_stage's ``run_window``, run here or in worker processes
-(edge.pipeline.window_pool).
+(edge.pipeline.window_queue).
 
 Stem candidates: with the camera path on, a window with a
 frame within ``camera.max_frame_age_s`` of its mid time takes the stems its detections select
@@ -20,10 +20,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import Counter, deque
-from collections.abc import Callable
-from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from collections import Counter
 
 import numpy as np
 
@@ -42,39 +39,17 @@ from edge.measure.types import Rejection, StemObservation
 from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
 from edge.perception.projection import CameraView
-from edge.pipeline.camera import CameraIntake, DetectionRequest, load_detector
+from edge.pipeline.camera import CameraIntake, load_detector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
-from edge.pipeline.window_pool import WindowPool, WindowWorkerError
-from edge.pipeline.window_stage import (
-    WindowJob,
-    WindowResult,
-    WindowSettings,
-    merge_parts,
-    run_window,
-)
+from edge.pipeline.window_queue import PendingWindow, WindowQueue
+from edge.pipeline.window_stage import WindowJob, WindowSettings
 from edge.pose import PoseTrack, SiteFrame
 from edge.pose.time_offset import GyroLog
 from edge.rig import Rig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class _Pending:
-    """A window between its job and its fusion: what this process counted for it (applied when
-    it is fused, before the job's own counts), and the job's result or, with a pool, its
-    Future. With a pool, a job whose camera frame is still being detected waits here
-    (``job``, ``request``, ``view``) until the detections are in."""
-
-    t_last_ns: int
-    counters: Counter[str]
-    result: WindowResult | None = None
-    future: Future[WindowResult] | None = None
-    job: WindowJob | None = None
-    request: DetectionRequest | None = None
-    view: CameraView | None = None
 
 
 class Pipeline:
@@ -95,18 +70,14 @@ class Pipeline:
         ``config.camera.model`` names), used when ``config.camera.enabled``.
 
         ``measure_workers`` > 0: each window's stem finding, association and measurement
-        (``run_window``) run in that many worker processes (edge.pipeline.window_pool) while
-        this one reads, decodes and deskews the next windows; results are fused in window order,
-        so the map is the same as in-process (0). A window is then
-        fused (``windows``, ``window_t_ns``, ``observations``, the counters) once its results
-        are back: ``push`` and ``poll`` fold in what is ready, at most ``max_pending`` windows
-        wait, and ``finish`` waits for all of them and stops the workers.
-
-        ``split_windows`` (with workers): a window that comes while none is waiting is not
-        queued but measured at once in parts, one in this process and one in each worker
-        (``WindowJob.part``; every part finds the window's stems): about 1/(1 + workers) of the
-        measurement's latency for the stem finding's CPU once more per part, the same map.
-        For the live daemon, whose cores are mostly idle; a replay keeps them busy without."""
+        (``run_window``) run in that many worker processes while this one reads, decodes and
+        deskews the next windows (``window_queue``, edge.pipeline.window_queue: at most
+        ``max_pending`` windows wait; ``split_windows`` runs a window that finds the workers idle
+        in parts, here and in each worker, for the live daemon's latency). Results are fused in
+        window order, so the map is the same as in-process (0); a window is then fused
+        (``windows``, ``window_t_ns``, ``observations``, the counters) once its results are
+        back: ``push`` and ``poll`` fold in what is ready, ``finish`` waits for all of them and
+        stops the workers."""
         self.rig = rig
         self.config = config or EdgeConfig()
         c = self.config
@@ -126,12 +97,7 @@ class Pipeline:
         self.windows = 0
         self.window_t_ns: int | None = None
         self.resume_windows = 0
-        self.max_pending = max_pending
-        self.split_windows = split_windows
-        self.windows_split = 0  # windows measured in parts (``split_windows``)
         self._assembled = 0  # windows the LiDAR intake completed (fused or not)
-        self._pending: deque[_Pending] = deque()
-        self._sent = 0  # jobs submitted to the workers (round robin)
         lidar = rig.lidar
         self.settings = WindowSettings(
             stems=c.stems, association=c.camera.association,
@@ -141,10 +107,12 @@ class Pipeline:
             extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
             gnss_bias_fraction=c.pose.gnss_bias_fraction,
         )
-        self._pools = [WindowPool(self.settings) for _ in range(measure_workers)]
-        #: with a pool, message counts wait for the next window (so a checkpoint's counters are
-        #: those at that window's assembly, as without one)
-        self._msg_counters: Counter[str] = Counter() if self._pools else self.counters
+        self.window_queue = WindowQueue(self.settings, measure_workers, max_pending=max_pending,
+                                        split=split_windows, fuse=self._fuse,
+                                        timings=self.timings)
+        #: with workers, message counts wait for the next window (so a checkpoint's counters
+        #: are those at that window's assembly, as without them)
+        self._msg_counters: Counter[str] = Counter() if measure_workers else self.counters
         self.camera: CameraIntake | None = None
         if c.camera.enabled:
             if rig.camera is None:
@@ -170,9 +138,8 @@ class Pipeline:
                 self.timings["lidar"] += time.perf_counter() - start
                 for window in windows:
                     self._process(window)
-                if self._pending:
-                    self._send(block=False)
-                    self._collect(block_above=None)
+                if len(self.window_queue):
+                    self.window_queue.poll()
             case LidarPacket():
                 self._msg_counters["lidar_position_packets"] += 1
             case NmeaSentence():
@@ -189,7 +156,7 @@ class Pipeline:
         self.gnss.flush()
         for window in self.lidar.flush():
             self._process(window)
-        self._collect(block_above=0)
+        self.window_queue.drain()
         if self._msg_counters is not self.counters:
             self.counters.update(self._msg_counters)
             self._msg_counters.clear()
@@ -221,18 +188,14 @@ class Pipeline:
     def poll(self) -> int:
         """Fold the measurement results that are ready into the map, in window order (with a
         measurement pool; a no-op without); returns the windows folded. ``push`` polls too."""
-        self._send(block=False)
-        return self._collect(block_above=None)
+        return self.window_queue.poll()
 
     def close(self) -> None:
         """Stop the measurement workers and the detector thread (``finish`` does; idempotent).
         Results not yet folded are dropped."""
         if self.camera is not None:
             self.camera.close()
-        for pool in self._pools:
-            pool.close()
-        self._pools = []
-        self._pending.clear()
+        self.window_queue.close()
 
     def _process(self, window: Window) -> None:
         self._assembled += 1
@@ -244,132 +207,14 @@ class Pipeline:
             self.windows += 1
             self.window_t_ns = window.t_last_ns
             return
-        # the earlier windows' detections first: the camera intake resolves requests in order
-        for earlier in self._pending:
-            self._send_one(earlier, block=True)
-        pending = self._prepare(window)
-        if not self._pools:
-            self._run_here(pending)
-            self._fuse(pending)
-            return
-        self._pending.append(pending)
-        if self.split_windows and len(self._pending) == 1:
-            self._run_split(pending)
-        self._send(block=False)
-        self._collect(block_above=self.max_pending)
+        self.window_queue.detections_first()  # the camera intake resolves requests in order
+        self.window_queue.add(self._prepare(window))
 
-    #: jobs in a worker's pipe or in progress at most: the others wait here, so that this
-    #: process can take them itself when the workers fall behind (``_collect``)
-    IN_FLIGHT_PER_WORKER = 2
-
-    def _send(self, block: bool) -> None:
-        """Submit the queued windows' jobs to the workers, in window order, while fewer than
-        ``IN_FLIGHT_PER_WORKER`` per worker are in flight; a job whose frame is still being
-        detected waits (``block``: for the detections) and holds back those after it."""
-        in_flight = sum(p.future is not None and not p.future.done() for p in self._pending)
-        for pending in self._pending:
-            if pending.job is None:
-                continue
-            if in_flight >= self.IN_FLIGHT_PER_WORKER * len(self._pools):
-                return
-            if not self._send_one(pending, block):
-                return
-            self._sent += 1
-            pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
-            pending.job = None
-            in_flight += 1
-
-    def _run_here(self, pending: _Pending) -> None:
-        """Run a window's job in this process, its detections first (only the newest window's
-        can be outstanding: ``_process`` resolves the others before it asks for a frame)."""
-        self._send_one(pending, block=True)
-        job, pending.job = pending.job, None
-        assert job is not None
-        pending.result = self._result_of(pending, lambda: run_window(job, self.settings))
-
-    def _run_split(self, pending: _Pending) -> None:
-        """Run a window's job in parts, the first here while the workers run the others (none
-        of them has another job: nothing else is waiting), and join their results."""
-        self._send_one(pending, block=True)
-        job, pending.job = pending.job, None
-        assert job is not None
-        n = 1 + len(self._pools)
-        futures = [pool.submit(replace(job, part=(k, n))) for k, pool in enumerate(self._pools, 1)]
-        here = self._result_of(pending, lambda: run_window(replace(job, part=(0, n)),
-                                                           self.settings))
-        start = time.perf_counter()
-        parts = [here, *(self._result_of(pending, f.result) for f in futures)]
-        self.timings["worker_wait"] += time.perf_counter() - start
-        failed = [p for p in parts if p.counters["windows_failed"]]
-        pending.result = failed[0] if failed else merge_parts(parts)
-        self.windows_split += 1
-
-    def _result_of(self, pending: _Pending, result: Callable[[], WindowResult]) -> WindowResult:
-        """``result()``, the window stage's result for ``pending``; where the stage raised, the
-        window is logged and counted (``windows_failed``) and measures nothing, wherever it ran,
-        and the run goes on. A worker that is gone (WindowWorkerError) is raised."""
-        try:
-            return result()
-        except WindowWorkerError:
-            raise
-        except Exception as exc:
-            log.error("window ending at %d ns: the window stage failed (%s: %s); window skipped",
-                      pending.t_last_ns, type(exc).__name__, exc)
-            return WindowResult(Counter(windows_failed=1), Counter(), [], None, Counter())
-
-    def _send_one(self, pending: _Pending, block: bool) -> bool:
-        """Complete the job of ``pending`` with its frame's detections (where the frame
-        decoded and had a pose); False where they are not in and ``block`` is false."""
-        request = pending.request
-        if request is None:
-            return True
-        if not block and not request.done():
-            return False
-        pending.request = None
-        frame = request.result()
-        if frame is None:
-            return True
-        if pending.view is None:
-            pending.counters["camera_frame_no_pose"] += 1
-            return True
-        assert pending.job is not None
-        pending.job = replace(pending.job, view=pending.view, detections=frame.detections,
-                              mask_scale=frame.scale)
-        pending.view = None
-        return True
-
-    def _collect(self, block_above: int | None) -> int:
-        """Fuse finished windows from the front of the queue; with ``block_above``, wait for
-        the oldest while more than that many are queued. Returns the windows fused."""
-        done = 0
-        while self._pending:
-            head = self._pending[0]
-            must = block_above is not None and len(self._pending) > block_above
-            if head.result is None and (head.future is None or not head.future.done()):
-                if not must:
-                    break
-                # rather than wait for the workers, take the newest job not sent yet (the
-                # workers go on with theirs; the results are the same wherever a job runs)
-                unsent = [p for p in self._pending if p.job is not None]
-                if unsent:
-                    self._run_here(unsent[-1])
-                    self._send(block=False)
-                    continue
-            if head.future is not None:
-                start = time.perf_counter()
-                head.result = self._result_of(head, head.future.result)
-                self.timings["worker_wait"] += time.perf_counter() - start
-                head.future = None
-            self._pending.popleft()
-            self._fuse(head)
-            done += 1
-        return done
-
-    def _prepare(self, window: Window) -> _Pending:
+    def _prepare(self, window: Window) -> PendingWindow:
         """A window's job for ``run_window``: its points near the stem heights with their ground
         (from this process's ground map), the pose at its mid time and, where it has a camera
         frame, the camera's view at the frame (its detections are added when they are in:
-        ``_send_one``). What this process counts for the window goes into the pending entry,
+        ``WindowQueue``). What this process counts for the window goes into the pending entry,
         applied when it is fused."""
         counters: Counter[str] = Counter()
         if self._msg_counters is not self.counters:
@@ -390,9 +235,9 @@ class Pipeline:
         if request is not None and (shot := request.shot()) is not None:
             view = self._camera_view(*shot)
         self.timings["prepare"] += time.perf_counter() - start
-        return _Pending(window.t_last_ns, counters, job=job, request=request, view=view)
+        return PendingWindow(window.t_last_ns, counters, job=job, request=request, view=view)
 
-    def _fuse(self, pending: _Pending) -> None:
+    def _fuse(self, pending: PendingWindow) -> None:
         """One window into the map: its counts, its rejections and its observations."""
         self.windows += 1
         self.window_t_ns = pending.t_last_ns

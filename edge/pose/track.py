@@ -346,23 +346,23 @@ class PoseTrack:
         result of each time is its own, whatever else is in the batch)."""
         if not self._imu_attitude:
             return None
-        todo = []
-        for derived, series in ((self._heading_imu_yaw, self._headings),
-                                (self._fix_imu, self._fixes)):
+        todo = []  # (cache, its sample times to add, their first index, value of R_site_base)
+        for derived, series, value in ((self._heading_imu_yaw, self._headings, yaw_zyx),
+                                       (self._fix_imu, self._fixes, None)):
             if len(series):
                 times = series.arrays()[0]
                 end = self._final(times)[1]
                 start = derived.next_missing(end)
                 if start is not None:
-                    todo.append((derived, times[start:end], start))
+                    todo.append((derived, times[start:end], start, value))
         if not todo:
             return self._imu_base(t)
-        R = self._imu_base(np.concatenate([t, *(times for _, times, _ in todo)]))
+        R = self._imu_base(np.concatenate([t, *(item[1] for item in todo)]))
         k = len(t)
-        for derived, times, start in todo:
+        for derived, times, start, value in todo:
             part = R[k : k + len(times)]
             k += len(times)
-            derived.put(start, yaw_zyx(part) if derived is self._heading_imu_yaw else part)
+            derived.put(start, part if value is None else value(part))
         return R[: len(t)]
 
     def _imu_base(self, t: np.ndarray) -> np.ndarray:

@@ -1,0 +1,217 @@
+"""The windows between their preparation and their fusion: where each window's job runs (in this
+process, in a worker of edge.pipeline.window_pool, or in parts in both) and the order its result
+is fused in (window order, so the map is the same wherever the jobs ran).
+
+A window's camera detections may still be running on the camera intake's detector thread when
+its job is queued: the job waits (``PendingWindow.request`` and ``view``) until they are in, and
+holds back those after it. The camera intake resolves its requests in order, so the queue does
+too.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
+
+from edge.perception.projection import CameraView
+from edge.pipeline.camera import DetectionRequest
+from edge.pipeline.window_pool import WindowPool, WindowWorkerError
+from edge.pipeline.window_stage import (
+    WindowJob,
+    WindowResult,
+    WindowSettings,
+    merge_parts,
+    run_window,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PendingWindow:
+    """A window between its job and its fusion: what the pipeline counted for it (applied when
+    it is fused, before the job's own counts), its job (until it runs or is sent), and the job's
+    result or, sent to a worker, its Future. A job whose camera frame is still being detected
+    waits with the ``request`` and the camera's ``view`` until the detections are in."""
+
+    t_last_ns: int
+    counters: Counter[str]
+    result: WindowResult | None = None
+    future: Future[WindowResult] | None = None
+    job: WindowJob | None = None
+    request: DetectionRequest | None = None
+    view: CameraView | None = None
+
+
+class WindowQueue:
+    """Windows in (``add``), fused in window order through ``fuse``.
+
+    ``workers`` = 0: each window runs here as it comes and is fused at once. Otherwise jobs go
+    to the workers round robin and are fused once their results are back (``poll`` folds in
+    what is ready); at most ``max_pending`` windows wait, and when the workers fall behind this
+    process takes the newest job not sent yet itself. ``split``: a window that comes while none
+    is waiting is run at once in parts, one here and one in each worker (``WindowJob.part``).
+    Seconds waited for the workers go into ``timings["worker_wait"]``."""
+
+    #: jobs in a worker's pipe or in progress at most: the others wait here, so that this
+    #: process can take them itself when the workers fall behind (``_collect``)
+    IN_FLIGHT_PER_WORKER = 2
+
+    def __init__(self, settings: WindowSettings, workers: int, *, max_pending: int, split: bool,
+                 fuse: Callable[[PendingWindow], None], timings: Counter[str]) -> None:
+        self.settings = settings
+        self.max_pending = max_pending
+        self.split = split
+        self.windows_split = 0  # windows run in parts
+        self._fuse = fuse
+        self._timings = timings
+        self._pools = [WindowPool(settings) for _ in range(workers)]
+        self._pending: deque[PendingWindow] = deque()
+        self._sent = 0  # jobs submitted to the workers (round robin)
+
+    def __len__(self) -> int:
+        """Windows waiting for their result or their fusion."""
+        return len(self._pending)
+
+    def detections_first(self) -> None:
+        """Complete the waiting jobs with their detections (before the next window asks the
+        camera intake for a frame: it resolves requests in order)."""
+        for pending in self._pending:
+            self._complete(pending, block=True)
+
+    def add(self, pending: PendingWindow) -> None:
+        """Run or queue a window's job (see the class doc)."""
+        if not self._pools:
+            self._run_here(pending)
+            self._fuse(pending)
+            return
+        self._pending.append(pending)
+        if self.split and len(self._pending) == 1:
+            self._run_split(pending)
+        self._send(block=False)
+        self._collect(block_above=self.max_pending)
+
+    def poll(self) -> int:
+        """Send what can be sent and fuse the windows whose results are in; returns the windows
+        fused."""
+        self._send(block=False)
+        return self._collect(block_above=None)
+
+    def drain(self) -> None:
+        """Wait for every window and fuse it."""
+        self._collect(block_above=0)
+
+    def close(self) -> None:
+        """Stop the workers (idempotent); windows not yet fused are dropped."""
+        for pool in self._pools:
+            pool.close()
+        self._pools = []
+        self._pending.clear()
+
+    def _send(self, block: bool) -> None:
+        """Submit the queued windows' jobs to the workers, in window order, while fewer than
+        ``IN_FLIGHT_PER_WORKER`` per worker are in flight; a job whose frame is still being
+        detected waits (``block``: for the detections) and holds back those after it."""
+        in_flight = sum(p.future is not None and not p.future.done() for p in self._pending)
+        for pending in self._pending:
+            if pending.job is None:
+                continue
+            if in_flight >= self.IN_FLIGHT_PER_WORKER * len(self._pools):
+                return
+            if not self._complete(pending, block):
+                return
+            self._sent += 1
+            pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
+            pending.job = None
+            in_flight += 1
+
+    def _run_here(self, pending: PendingWindow) -> None:
+        """Run a window's job in this process, its detections first (only the newest window's
+        can be outstanding: ``detections_first`` resolved the others)."""
+        self._complete(pending, block=True)
+        job, pending.job = pending.job, None
+        assert job is not None
+        pending.result = self._result_of(pending, lambda: run_window(job, self.settings))
+
+    def _run_split(self, pending: PendingWindow) -> None:
+        """Run a window's job in parts, the first here while the workers run the others (none
+        of them has another job: nothing else is waiting), and join their results."""
+        self._complete(pending, block=True)
+        job, pending.job = pending.job, None
+        assert job is not None
+        n = 1 + len(self._pools)
+        futures = [pool.submit(replace(job, part=(k, n))) for k, pool in enumerate(self._pools, 1)]
+        here = self._result_of(pending, lambda: run_window(replace(job, part=(0, n)),
+                                                           self.settings))
+        start = time.perf_counter()
+        parts = [here, *(self._result_of(pending, f.result) for f in futures)]
+        self._timings["worker_wait"] += time.perf_counter() - start
+        failed = [p for p in parts if p.counters["windows_failed"]]
+        pending.result = failed[0] if failed else merge_parts(parts)
+        self.windows_split += 1
+
+    def _result_of(self, pending: PendingWindow, result: Callable[[], WindowResult]
+                   ) -> WindowResult:
+        """``result()``, the window stage's result for ``pending``; where the stage raised, the
+        window is logged and counted (``windows_failed``) and measures nothing, wherever it ran,
+        and the run goes on. A worker that is gone (WindowWorkerError) is raised."""
+        try:
+            return result()
+        except WindowWorkerError:
+            raise
+        except Exception as exc:
+            log.error("window ending at %d ns: the window stage failed (%s: %s); window skipped",
+                      pending.t_last_ns, type(exc).__name__, exc)
+            return WindowResult(Counter(windows_failed=1), Counter(), [], None, Counter())
+
+    def _complete(self, pending: PendingWindow, block: bool) -> bool:
+        """Complete the job of ``pending`` with its frame's detections (where the frame
+        decoded and had a pose); False where they are not in and ``block`` is false."""
+        request = pending.request
+        if request is None:
+            return True
+        if not block and not request.done():
+            return False
+        pending.request = None
+        frame = request.result()
+        if frame is None:
+            return True
+        if pending.view is None:
+            pending.counters["camera_frame_no_pose"] += 1
+            return True
+        assert pending.job is not None
+        pending.job = replace(pending.job, view=pending.view, detections=frame.detections,
+                              mask_scale=frame.scale)
+        pending.view = None
+        return True
+
+    def _collect(self, block_above: int | None) -> int:
+        """Fuse finished windows from the front of the queue; with ``block_above``, wait for
+        the oldest while more than that many are queued. Returns the windows fused."""
+        done = 0
+        while self._pending:
+            head = self._pending[0]
+            must = block_above is not None and len(self._pending) > block_above
+            if head.result is None and (head.future is None or not head.future.done()):
+                if not must:
+                    break
+                # rather than wait for the workers, take the newest job not sent yet (the
+                # workers go on with theirs; the results are the same wherever a job runs)
+                unsent = [p for p in self._pending if p.job is not None]
+                if unsent:
+                    self._run_here(unsent[-1])
+                    self._send(block=False)
+                    continue
+            if head.future is not None:
+                start = time.perf_counter()
+                head.result = self._result_of(head, head.future.result)
+                self._timings["worker_wait"] += time.perf_counter() - start
+                head.future = None
+            self._pending.popleft()
+            self._fuse(head)
+            done += 1
+        return done
