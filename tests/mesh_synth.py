@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 
 T0 = 1_780_304_400_000_000_000  # 2026-06-01T09:00:00Z
 

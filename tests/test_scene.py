@@ -10,7 +10,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 from edge.outputs.scene import (
     BREAST_HEIGHT_M,
     ELLIPSE_95_D2,

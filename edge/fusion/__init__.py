@@ -1,6 +1,8 @@
 """Per-tree fusion: observations of one stem become one tree with an honest estimate.
 
 - :mod:`edge.fusion.config`: :class:`FusionConfig`, the ``[fusion]`` section of the config.
+- :mod:`edge.fusion.estimate`: :class:`TreeEstimate` (what fusion reports of a tree) and
+  :class:`TrackStatus`.
 - :mod:`edge.fusion.track`: one tree's Kalman state, its systematic floor and its lifecycle.
 - :mod:`edge.fusion.treemap`: :class:`TreeMap`, association, lifecycle and duplicate merging.
 - :mod:`edge.fusion.observation`: a stem observation's validity, vector and covariances.
@@ -13,7 +15,7 @@
 """
 
 from edge.fusion.config import FusionConfig
-from edge.fusion.track import TrackStatus, TreeEstimate
+from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.treemap import TreeMap
 
 __all__ = ["FusionConfig", "TrackStatus", "TreeEstimate", "TreeMap"]

@@ -47,3 +47,15 @@ def on_rim(weak: Track, strong: Track, distance_m: float, tau_s: float, d2: floa
     var = float(u @ drift_offset_covariance(weak, strong, tau_s) @ u)
     var += (strong.p_random[2, 2] + strong.s_systematic[2, 2]) / 200.0**2
     return excess * excess <= d2 * var
+
+
+def shadow(a: Track, b: Track, tau_s: float, d2: float, rim: bool) -> int | None:
+    """Which of two confirmed tracks is not reported, if either: the weaker (fewer
+    observations; ties: the higher id) where one's centre lies inside the other's stem or, with
+    ``rim``, on the stronger's rim (:func:`on_rim`, ``tau_s`` and ``d2`` as there)."""
+    distance = math.hypot(a.x[0] - b.x[0], a.x[1] - b.x[1])
+    weaker, stronger = (b, a) if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) else (a, b)
+    inside = distance < max(a.x[2], b.x[2], 0.0) / 200.0
+    if inside or (rim and on_rim(weaker, stronger, distance, tau_s, d2)):
+        return weaker.track_id
+    return None

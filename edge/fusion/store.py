@@ -26,7 +26,8 @@ import numpy as np
 from edge.errors import InputError
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments
-from edge.fusion.track import Track, TrackStatus
+from edge.fusion.estimate import TrackStatus
+from edge.fusion.track import Track
 from edge.fusion.treemap import TreeMap
 
 SCHEMA_VERSION = "2"

@@ -34,15 +34,14 @@ first observation. A confirmed tree is never dropped; it can only be merged into
 
 from __future__ import annotations
 
-import enum
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
+from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.observation import (
     observation_vector,
     psd_clip,
@@ -54,49 +53,6 @@ from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
 _NS = 1_000_000_000
-
-
-class TrackStatus(enum.Enum):
-    """Lifecycle of a track."""
-
-    TENTATIVE = "tentative"
-    CONFIRMED = "confirmed"
-
-
-@dataclass(frozen=True, eq=False)
-class TreeEstimate:
-    """One confirmed tree as fusion reports it.
-
-    Frame: site ENU metres; cov_en is the (2, 2) horizontal covariance (m^2, random + systematic);
-    dbh_cm and sigma_dbh_cm in centimetres (1-sigma); times int64 ns UTC; units: the unit ids that
-    contributed, sorted.
-    """
-
-    tree_id: int
-    east_m: float
-    north_m: float
-    cov_en: np.ndarray
-    dbh_cm: float
-    sigma_dbh_cm: float
-    n_obs: int
-    based_on: str
-    first_seen_ns: int
-    last_seen_ns: int
-    units: tuple[str, ...]
-
-    @property
-    def sigma_east_m(self) -> float:
-        return float(np.sqrt(self.cov_en[0, 0]))
-
-    @property
-    def sigma_north_m(self) -> float:
-        return float(np.sqrt(self.cov_en[1, 1]))
-
-    @property
-    def rho_en(self) -> float:
-        """Correlation of the east and north errors."""
-        denom = np.sqrt(self.cov_en[0, 0] * self.cov_en[1, 1])
-        return float(self.cov_en[0, 1] / denom) if denom > 0 else 0.0
 
 
 def _weights(r: np.ndarray) -> tuple[float, float]:

@@ -48,6 +48,7 @@ from scipy.stats import chi2
 
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import map_tau_s
+from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.observation import (
     invalid_reason,
@@ -55,9 +56,9 @@ from edge.fusion.observation import (
     random_covariance,
     systematic_covariance,
 )
-from edge.fusion.overlap import on_rim
+from edge.fusion.overlap import shadow
 from edge.fusion.temporal import DbhSeries
-from edge.fusion.track import Track, TrackStatus, TreeEstimate
+from edge.fusion.track import Track
 from edge.measure.types import StemObservation
 
 _BIG = 1e12
@@ -348,7 +349,7 @@ class TreeMap:
         track with more observations (ties: the lower id wins), or has such a track inside
         its own; with ``config.shadow_overlap`` also when it lies on the rim of such a stem
         within what the GNSS drift between the two tracks' scans explains
-        (:func:`edge.fusion.overlap.on_rim`): partial arcs of a thick stem seen in a few
+        (:func:`edge.fusion.overlap.shadow`): partial arcs of a thick stem seen in a few
         scans whose GNSS error the stem's average over its pass does not share. A small stem
         touching a thick one, seen in the same scans, shares their GNSS error and stays a
         tree."""
@@ -361,17 +362,10 @@ class TreeMap:
             a = confirmed[track_id]
             for other_id in self._grid.near(a.x[0], a.x[1]):
                 b = confirmed.get(other_id)
-                if b is None or other_id <= track_id:
-                    continue
-                distance = math.hypot(a.x[0] - b.x[0], a.x[1] - b.x[1])
-                inside = distance < max(a.x[2], b.x[2], 0.0) / 200.0
-                weaker, stronger = (b, a) if (b.n_obs, -b.track_id) < (a.n_obs, -a.track_id) \
-                    else (a, b)
-                rim = self.config.shadow_overlap and on_rim(
-                    weaker, stronger, distance, tau, self.overlap_d2
-                )
-                if inside or rim:
-                    out.add(weaker.track_id)
+                if b is not None and other_id > track_id:
+                    hidden = shadow(a, b, tau, self.overlap_d2, self.config.shadow_overlap)
+                    if hidden is not None:
+                        out.add(hidden)
         return sorted(out)
 
     def reported(self) -> list[Track]:

@@ -23,7 +23,7 @@ must share: set the same ``[site] origin`` on every unit)::
     from edge.mesh import MeshNode, MeshConfig
     node = MeshNode("deploy/zenoh/peer.json5", site="stand7", unit="harvester1",
                     origin=(lat, lon, h), config=MeshConfig())
-    node.publish(trees)             # list[edge.fusion.track.TreeEstimate]: own trees, any time;
+    node.publish(trees)             # list[edge.fusion.estimate.TreeEstimate]: own trees, any time;
                                     # only changed trees go out, rate-limited, with full refreshes
     node.flush(full=False)          # send queued changes now if the rate limit allows;
                                     # full=True: every own tree now (end of a run)

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 from edge.mesh.config import MeshConfig
 from edge.mesh.offsets import Solution, solve
 from edge.mesh.state import Snapshot

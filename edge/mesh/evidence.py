@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 from edge.fusion.treemap import TreeMap
 
 

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from edge.errors import InputError
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 from edge.mesh import keys
 from edge.mesh.config import MeshConfig
 from edge.mesh.consensus import Consensus, reconcile
@@ -32,9 +32,11 @@ from edge.mesh.wire import (
     KIND_FULL,
     KIND_STATE,
     RECORD,
+    encodable,
     encode,
     encode_trees,
     origin_crc,
+    same_summary,
     tombstones,
 )
 from edge.outputs.inventory import InventoryRow, rows_from_trees
@@ -137,7 +139,7 @@ class MeshNode:
             try:
                 recs = encode_trees(good, [0] * len(good), base, gp, gd)
             except ValueError:  # rare: find and skip the non-finite trees one by one
-                keep = [i for i, t in enumerate(good) if _finite(t)]
+                keep = [i for i, t in enumerate(good) if encodable(t)]
                 self._stats["skipped_own_trees"] += len(good) - len(keep)
                 log.warning("mesh: skipped %d non-finite own trees", len(good) - len(keep))
                 good = [good[i] for i in keep]
@@ -149,7 +151,7 @@ class MeshNode:
                 tree_id = int(rec["tree_id"])
                 present.add(tree_id)
                 old = self._own.get(tree_id)
-                if old is not None and _same(old, rec):
+                if old is not None and same_summary(old, rec):
                     continue
                 rec["version"] = (int(old["version"]) if old is not None else 0) + 1
                 self._own[tree_id] = rec
@@ -389,22 +391,6 @@ class MeshNode:
                     self._status()
             except Exception:
                 log.exception("mesh worker step failed (continuing)")
-
-
-def _finite(tree: TreeEstimate) -> bool:
-    try:
-        encode_trees([tree], [1], tree.first_seen_ns)
-    except ValueError:
-        return False
-    return True
-
-
-def _same(a: np.void, b: np.void) -> bool:
-    """Same summary apart from the version."""
-    x, y = a.copy(), b.copy()
-    x["version"] = 0
-    y["version"] = 0
-    return x.tobytes() == y.tobytes()
 
 
 def _chunks(arr: np.ndarray, size: int) -> list[np.ndarray]:

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.errors import EdgeError
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 
 MAGIC = b"EM"
 WIRE_VERSION = 1
@@ -181,6 +181,23 @@ def encode_trees(
     out["last_ms"] = _ms(np.array([t.last_seen_ns for t in trees], dtype=np.int64), base_ns)
     out["flags"] = [flags_of(t.based_on) for t in trees]
     return out
+
+
+def encodable(tree: TreeEstimate) -> bool:
+    """Whether ``tree`` can be encoded (``encode_trees`` refuses non-finite values)."""
+    try:
+        encode_trees([tree], [1], tree.first_seen_ns)
+    except ValueError:
+        return False
+    return True
+
+
+def same_summary(a: np.void, b: np.void) -> bool:
+    """Two records (RECORD) that say the same of a tree, their versions aside."""
+    x, y = a.copy(), b.copy()
+    x["version"] = 0
+    y["version"] = 0
+    return x.tobytes() == y.tobytes()
 
 
 def tombstones(tree_ids: Sequence[int], versions: Sequence[int]) -> np.ndarray:

@@ -28,7 +28,7 @@ import numpy as np
 import pymap3d
 
 from edge.errors import InputError
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 
 COLUMNS = (
     "tree_id",

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from edge.fusion.estimate import TrackStatus
 from edge.fusion.temporal import DbhSeries, compare_filters
-from edge.fusion.track import TrackStatus
 from edge.fusion.treemap import TreeMap
 from edge.measure.types import Rejection, StemObservation
 from edge.outputs.inventory import write_text_atomic

@@ -50,7 +50,7 @@ from mcap.writer import CompressionType, Writer
 from scipy.stats import chi2
 
 from edge import __version__
-from edge.fusion.track import TreeEstimate
+from edge.fusion.estimate import TreeEstimate
 from edge.pose import SiteFrame
 
 FRAME_SITE = "site"
