@@ -10,6 +10,7 @@ from edge.measure import arrays
 from edge.measure.circle import fit_robust
 from edge.measure.cluster import main_cluster
 from edge.measure.lm import (
+    _loss_curvature,
     _loss_rho,
     _loss_weights,
     _point_residuals_jacobian,
@@ -63,13 +64,16 @@ def test_the_solvers_residuals_and_jacobian_are_the_exact_ones_up_to_rounding() 
 
 
 @pytest.mark.parametrize("loss", ["soft_l1", "linear", "huber", "cauchy", "arctan"])
-def test_the_solvers_loss_sum_and_weights_are_the_general_ones_bit_for_bit(loss: str) -> None:
+def test_the_solvers_loss_sum_and_weights_are_the_general_ones(loss: str) -> None:
     for n in (1, 7, 50, 333):
         q = (RNG.standard_t(2, n) / 2) ** 2  # heavy tails: some points far out
-        w = np.full(n + 2, -1.0)
-        total = _rho_sum_and_weights(loss, q, w[:n])
+        w, h = np.full(n + 2, -1.0), np.full(n + 2, -1.0)
+        total = _rho_sum_and_weights(loss, q, w[:n], h[:n])
         assert _same(total, np.add.reduce(_loss_rho(loss, q)))  # soft_l1: 2 sum(s - 1)
         assert _same(w[:n], _loss_weights(loss, q)) and (w[n:] == -1.0).all()
+        assert np.allclose(h[:n], _loss_curvature(loss, q), rtol=1e-14) and (h[n:] == -1.0).all()
+        if loss == "soft_l1":  # rho' + 2 q rho'' of rho = 2 (sqrt(1 + q) - 1)
+            assert np.allclose(h[:n], 1 / np.sqrt(1 + q) - q / (1 + q) ** 1.5, rtol=1e-12)
 
 
 def test_a_scalar_extra_sigma_is_the_same_as_a_full_one() -> None:

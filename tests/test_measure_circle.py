@@ -131,3 +131,41 @@ def test_bad_arrays_raise_typed_errors():
         fit_taubin(np.array([[0.0, np.nan], [1, 1], [2, 0]]))
     with pytest.raises(MeasureError):
         fit_taubin(np.zeros((5, 3)))
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "cauchy", "linear"])
+def test_the_solver_reaches_the_robust_cost_minimum(loss):
+    """The leaning-circle fit ends at the minimum of its robust cost, 0.5 (f^2 sum rho(r_i^2 /
+    f^2) + the lean-prior terms), that a general minimiser (BFGS) finds from the same start, on
+    partial arcs with mixed pixels: its normal equations (the loss's curvature included, as in
+    scipy's least_squares) solve that problem."""
+    from scipy.optimize import minimize
+
+    from edge.measure.lm import _loss_rho, _Problem
+
+    rng = np.random.default_rng(5)
+    f = 2.0
+    for trial in range(10):
+        r = rng.uniform(0.08, 0.35)
+        xy = arc(2.0, 1.0, r, rng.uniform(0, 6.3), np.radians(rng.uniform(100, 220)), n=50)
+        z = rng.uniform(-0.1, 0.1, len(xy))
+        xy = xy + np.outer(z, rng.normal(0, 0.03, 2)) + rng.normal(0, 0.004, xy.shape)
+        bad = rng.choice(len(xy), 5, replace=False)  # mixed pixels, 2-20 cm behind the stem
+        xy[bad] += (xy[bad] - (2.0, 1.0)) / r * rng.uniform(0.02, 0.2, (5, 1))
+        sig = rng.uniform(0.003, 0.006, len(xy))
+        # a start in the circle's basin (far from it the robust cost also falls towards a line,
+        # which is why fit_robust starts from MSAC): the true circle, 1 cm off
+        init = (2.0 + rng.normal(0, 0.01), 1.0 + rng.normal(0, 0.01), r + rng.normal(0, 0.01))
+        fit = fit_geometric(xy, z, 0.0, init, sig, loss=loss, f_scale_sigmas=f)
+        prob, n = _Problem(xy, z, sig, 0.1, np.zeros(len(xy))), len(xy)
+
+        def cost(p, prob=prob, n=n):
+            res = prob.residuals(np.asarray(p, float))[0]
+            return 0.5 * (f**2 * _loss_rho(loss, res[:n] ** 2 / f**2).sum()
+                          + res[n] ** 2 + res[n + 1] ** 2)
+
+        best = minimize(cost, np.r_[init, 0.0, 0.0], method="BFGS", options={"gtol": 1e-9})
+        # the solver stops at scipy's ftol, a relative cost change of 1e-8
+        assert cost(fit.params) <= best.fun * (1 + 1e-7), (trial, cost(fit.params), best.fun)
+        assert np.allclose(fit.params, best.x, atol=1e-4), (trial, fit.params - best.x)
+

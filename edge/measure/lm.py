@@ -11,10 +11,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg.lapack import dgesv
 
 from edge.measure.errors import MeasureError
-
-_EYE5 = np.eye(5)  # read only
 
 
 def _point_residuals_jacobian(p, xy, dz, sig, prior, offset):
@@ -68,9 +67,9 @@ class _Problem:
         self.jac[:n, 2] = -1.0 / sig
         self.jac[n, 3] = self.jac[n + 1, 4] = 1.0 / prior
         self.jw = np.empty((n + 2, 5))
-        # two IRLS weight buffers (N + 2,): the accepted point's and a trial point's; the prior
-        # terms' weights stay 1
-        self.w_bufs = (np.ones(n + 2), np.ones(n + 2))
+        # two pairs of weight buffers (N + 2,), gradient and curvature weights: the accepted
+        # point's and a trial point's; the prior terms' weights stay 1
+        self.w_bufs = ((np.ones(n + 2), np.ones(n + 2)), (np.ones(n + 2), np.ones(n + 2)))
 
     def residuals(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Normalised residuals (N + 2,) at p (a new array), with the (2, N) offsets from the
@@ -95,33 +94,43 @@ class _Problem:
         np.multiply(cols[:2, :n], self.dz, out=cols[3:5, :n])  # -ux dz, -uy dz
         return self.jac
 
-    def linearise(self, r, d, dist, w) -> tuple[np.ndarray, np.ndarray]:
-        """(J^T W J (5, 5), J^T W r (5,)) at residuals r (with residuals()' d, dist) and the
-        IRLS weights w (N + 2,) of all residuals (the prior terms' are 1; see w_bufs)."""
+    def linearise(self, r, d, dist, w, h) -> tuple[np.ndarray, np.ndarray]:
+        """(J^T H J (5, 5), J^T W r (5,)) at residuals r (with residuals()' d, dist): the
+        Gauss-Newton Hessian and the gradient of the robust cost, from the gradient weights w =
+        rho'(q) and the curvature weights h (_loss_curvature) (N + 2,) of all residuals (the
+        prior terms' are 1; see w_bufs)."""
         jac = self.jacobian(d, dist)
-        jw = np.multiply(jac, w[:, None], out=self.jw)
-        return jw.T @ jac, jw.T @ r
+        jh = np.multiply(jac, h[:, None], out=self.jw)
+        return jh.T @ jac, jac.T @ (w * r)
 
 
-def _rho_sum_and_weights(loss: str, q: np.ndarray, w_out: np.ndarray) -> float:
+def _rho_sum_and_weights(loss: str, q: np.ndarray, w_out: np.ndarray,
+                         h_out: np.ndarray | None = None) -> float:
     """sum(rho(q)) of scipy's losses (_loss_rho) at q = (residual / f_scale)^2 (N,), with the
-    IRLS weights rho'(q) (_loss_weights) written into w_out (N,). soft_l1 shares its square
-    root, and sums s - 1 then doubles: doubling is exact, so each partial sum of numpy's
-    pairwise sum is the same as for 2 (s - 1), bit for bit."""
+    IRLS weights rho'(q) (_loss_weights) written into w_out (N,) and, given h_out (N,), the
+    curvature weights (_loss_curvature). soft_l1 shares its square root, and sums s - 1 then
+    doubles: doubling is exact, so each partial sum of numpy's pairwise sum is the same as for
+    2 (s - 1), bit for bit."""
     if loss == "soft_l1":
         s = np.sqrt(1 + q)
         np.divide(1.0, s, out=w_out)
+        if h_out is not None:
+            np.divide(w_out, 1 + q, out=h_out)  # (1 + q)^-3/2
         return 2.0 * np.add.reduce(s - 1)
     w_out[...] = _loss_weights(loss, q)
+    if h_out is not None:
+        h_out[...] = _loss_curvature(loss, q)
     return np.add.reduce(_loss_rho(loss, q))  # rho.sum()
 
 
 def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
     """Minimise 0.5 sum f^2 rho((r_i / f)^2) over the 5 circle parameters by Levenberg-Marquardt
-    on the IRLS normal equations (J^T W J + lambda diag) dx = -J^T W r, W = rho'(q): the same
-    minimiser as scipy's least_squares with that loss (its stationarity condition J^T W r = 0),
-    without its per-call overhead (the fit runs several times per observation). Returns (x,
-    converged)."""
+    on the robust normal equations (J^T H J + lambda diag) dx = -J^T W r, W = rho'(q), H the
+    curvature weights (_loss_curvature: for soft_l1 the loss's own curvature, as scipy's
+    least_squares scales its Jacobian, which takes a fifth fewer iterations than IRLS's H = W):
+    the same minimiser as scipy's least_squares with that loss (its stationarity condition
+    J^T W r = 0), without its per-call overhead (the fit runs several times per observation).
+    Returns (x, converged)."""
     prob = _Problem(*args)
     n = prob.n
     x_scale = np.asarray(x_scale, float)
@@ -129,10 +138,10 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
     diag_floor = 1e-12 * (1.0 / x_scale**2)
     f2 = f_scale**2
 
-    def cost_of(r, w):
-        """The cost of residuals r, with the points' IRLS weights rho'(q) written into w[:N]
-        (w: one of prob.w_bufs)."""
-        rho_sum = _rho_sum_and_weights(loss, r[:n] ** 2 / f2, w[:n])
+    def cost_of(r, wh):
+        """The cost of residuals r, with the points' gradient and curvature weights written into
+        wh's two buffers' first N (wh: one of prob.w_bufs)."""
+        rho_sum = _rho_sum_and_weights(loss, r[:n] ** 2 / f2, wh[0][:n], wh[1][:n])
         return 0.5 * (f2 * rho_sum + r[n] ** 2 + r[n + 1] ** 2)
 
     x = np.asarray(x0, float).copy()
@@ -143,13 +152,15 @@ def _robust_lm(x0, args, loss, f_scale, x_scale, max_iter=100):
     for _ in range(max_iter):
         # the Jacobian only at accepted points that are not the last (a rejected step or the
         # converged point never uses it)
-        a, g = prob.linearise(r, d, dist, wq)
+        a, g = prob.linearise(r, d, dist, *wq)
         diag = np.maximum(a.diagonal(), diag_floor)
         while True:
-            try:
-                # the step is -dx: x - dx is x + (-dx) bit for bit
-                dx = np.linalg.solve(a + lam * diag * _EYE5, g)
-            except np.linalg.LinAlgError:
+            # LAPACK's gesv, what np.linalg.solve calls, without its checks (~5 us a call);
+            # info > 0: singular. The step is -dx: x - dx is x + (-dx) bit for bit
+            damped = a.copy()
+            damped.flat[::6] += lam * diag
+            dx, info = dgesv(damped, g, overwrite_a=True)[2:]
+            if info != 0:
                 lam *= 10
                 if lam > 1e12:
                     return x, False
@@ -185,3 +196,15 @@ def _loss_weights(loss: str, q: np.ndarray) -> np.ndarray:
     if loss == "arctan":
         return 1 / (1 + q**2)
     return 1 / np.sqrt(1 + q)  # soft_l1
+
+
+def _loss_curvature(loss: str, q: np.ndarray) -> np.ndarray:
+    """Curvature weights of the Gauss-Newton Hessian J^T diag(h) J of the robust cost at q =
+    (residual / f_scale)^2: rho'(q) + 2 q rho''(q) for soft_l1 ((1 + q)^-3/2, positive
+    everywhere). For huber, cauchy and arctan that term vanishes or turns negative beyond q = 1
+    (scipy floors it at machine epsilon inside a trust region, which the diagonal damping here
+    does not replace: a fit whose points are mostly beyond q = 1 would stall), so those keep the
+    IRLS weights rho'(q), as linear does (both 1 there)."""
+    if loss == "soft_l1":
+        return (1 + q) ** -1.5
+    return _loss_weights(loss, q)
