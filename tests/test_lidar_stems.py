@@ -107,7 +107,7 @@ def test_the_grid_components_are_those_of_every_linked_pair() -> None:
     link_m does, on clouds dense to sparse and on chains just inside or outside the link."""
     from scipy.spatial import cKDTree
 
-    from edge.perception.lidar_stems import _GRID_FROM_POINTS, connected_labels, link_components
+    from edge.components import GRID_FROM_POINTS, connected_labels, link_components
 
     rng = np.random.default_rng(8)
     xyz, _ = scene(1)
@@ -118,9 +118,13 @@ def test_the_grid_components_are_those_of_every_linked_pair() -> None:
     clouds += [t * 0.0799 + 7.0, t * 0.0801 - 3.0, t * 0.0799 * np.array([[1, -1]])]
     link = LidarStemConfig().link_m
     for xy in clouds:
-        assert len(xy) >= _GRID_FROM_POINTS
+        assert len(xy) >= GRID_FROM_POINTS
         want = connected_labels(len(xy), cKDTree(xy).query_pairs(link, output_type="ndarray"))
         got = link_components(xy, link)
         assert got[0] == want[0] and np.array_equal(got[1], want[1])
     assert link_components(clouds[-3], link)[0] == 1  # the chains: one piece, or all apart
     assert link_components(clouds[-2], link)[0] == len(clouds[-2])
+    for xy in (clouds[0][:150], clouds[1][:400]):  # the grid below its default size too
+        want = connected_labels(len(xy), cKDTree(xy).query_pairs(link, output_type="ndarray"))
+        got = link_components(xy, link, grid_from_points=0)
+        assert got[0] == want[0] and np.array_equal(got[1], want[1])

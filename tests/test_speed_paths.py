@@ -399,7 +399,7 @@ def test_the_union_find_labels_components_as_scipy_does() -> None:
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    from edge.perception.lidar_stems import connected_labels
+    from edge.components import connected_labels
 
     rng = np.random.default_rng(3)
     cases = [(1, np.zeros((0, 2), np.int64)), (7, np.zeros((0, 2), np.int64))]
