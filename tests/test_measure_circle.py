@@ -169,3 +169,21 @@ def test_the_solver_reaches_the_robust_cost_minimum(loss):
         assert cost(fit.params) <= best.fun * (1 + 1e-7), (trial, cost(fit.params), best.fun)
         assert np.allclose(fit.params, best.x, atol=1e-4), (trial, fit.params - best.x)
 
+
+def test_the_plain_circle_fit_is_the_papers_baseline():
+    """plain_circle_fit (the residual-learning paper's uncorrected fit): exact on a clean arc,
+    and pulled outward by one-sided mixed pixels where the pipeline's robust fit is not."""
+    from edge.measure.circle import plain_circle_fit
+
+    xy = arc(3.0, -1.0, 0.2, 0.4, np.radians(130))
+    assert np.allclose(plain_circle_fit(xy), (3.0, -1.0, 0.2), atol=1e-9)
+    rng = np.random.default_rng(3)
+    sensor = np.array([-5.0, 0.0])
+    xy = arc(0, 0, 0.2, np.radians(110), np.radians(140), n=80) + rng.normal(0, 0.005, (80, 2))
+    bad = np.r_[0:4, 76:80]  # both silhouette edges
+    rays = (xy[bad] - sensor) / np.linalg.norm(xy[bad] - sensor, axis=1)[:, None]
+    xy[bad] += rays * rng.uniform(0.05, 0.3, len(bad))[:, None]
+    robust, _ = fit_robust(xy, np.zeros(80), 0.0, np.tile(sensor, (80, 1)),
+                           range_sigma_m=0.005, angle_sigma_rad=0.002)
+    assert abs(robust.radius - 0.2) < 0.01
+    assert plain_circle_fit(xy)[2] - 0.2 > 0.02

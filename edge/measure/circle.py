@@ -40,6 +40,7 @@ __all__ = [
     "fit_pratt",
     "fit_robust",
     "fit_taubin",
+    "plain_circle_fit",
     "radial_point_sigmas",
     "ransac_circle",
 ]
@@ -195,6 +196,17 @@ def fit_geometric(
         n_points=n,
         cov_common=cov_common,
     )
+
+
+def plain_circle_fit(xy: np.ndarray) -> tuple[float, float, float]:
+    """The residual-learning paper's uncorrected circle fit (seeds/001): a Kasa fit, then the
+    geometric least-squares fit from it by Levenberg-Marquardt, every point weighted the same,
+    no robust loss, no lean and no edge offsets. xy: (N, 2) EN m; returns (cx, cy, r) m."""
+    xy = _check_xy(xy)
+    n = len(xy)
+    fit = fit_geometric(xy, np.zeros(n), 0.0, fit_kasa(xy), np.full(n, 0.01), loss="linear",
+                        lean_prior_sigma=1e-9)
+    return float(fit.params[0]), float(fit.params[1]), fit.radius
 
 
 def circle_residuals(fit: CircleFit, xy: np.ndarray, z: np.ndarray) -> np.ndarray:

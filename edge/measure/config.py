@@ -71,3 +71,8 @@ class MeasureConfig:
     # --- residual correction (edge.measure.correction; models/residual/README.md) ---
     correction_enabled: bool = False  # off: the uncorrected estimate, no "correction" term
     correction_model: str = ""  # ONNX file; "" = the repository's models/residual/residual.onnx
+    # --- evaluation ---
+    # also fit the residual-learning paper's uncorrected baseline on the band's points (Kasa,
+    # then plain least-squares Levenberg-Marquardt: no robust loss, weights, lean or edge
+    # offsets) into features["plain_circle_dbh_cm"]; off in the pipeline (one more fit)
+    baseline_features: bool = False

@@ -23,6 +23,7 @@ from edge.measure.circle import (
     CircleFit,
     circle_residuals,
     fit_robust,
+    plain_circle_fit,
 )
 from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
@@ -352,6 +353,11 @@ def measure_stem(
         "box_size_px": float("nan") if points.box_size_px is None else float(points.box_size_px),
         "uncorrected_dbh_cm": dbh_cm,
     }
+    if cfg.baseline_features:
+        try:
+            features["plain_circle_dbh_cm"] = 200 * plain_circle_fit(bxy)[2]
+        except MeasureError:
+            features["plain_circle_dbh_cm"] = float("nan")
     if corrector is None:
         corrector = corrector_for(cfg.correction_enabled, cfg.correction_model)
     dbh_corr, s_corr = corrector.correct(dbh_cm, features)

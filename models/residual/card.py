@@ -11,8 +11,9 @@ baseline, same weights and sigmas).
 
     python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
 
-With ``--by-arc`` it prints the per-observation table of the one-sided test instead: circle fit,
-reconciled and corrected DBH MAE / bias by the arc the circle fit covers (model card README).
+With ``--by-arc`` it prints the per-observation table of the one-sided test instead: the paper's
+plain circle fit, the pipeline's circle fit, the reconciled and the corrected DBH MAE / bias by
+the arc the circle fit covers (model card README).
 """
 
 from __future__ import annotations
@@ -65,8 +66,11 @@ ARC_BINS_DEG = ((0.0, 120.0), (120.0, 150.0), (150.0, 360.0), (0.0, 360.0))
 
 def by_arc(runs, config, cache, corrector) -> list[dict]:
     """Per observation (dataset.rows_of: each matched to its true tree), by the arc the circle
-    fit covers: MAE and bias (cm) of the plain circle fit, the reconciled (uncorrected) DBH and
-    the corrected one, and their MAE ratios to the circle fit's (the issue's one-sided test)."""
+    fit covers: MAE and bias (cm) of the paper's plain circle fit (features'
+    plain_circle_dbh_cm, from ``[measure] baseline_features``), the pipeline's circle fit, the
+    reconciled (uncorrected) DBH and the corrected one, and the MAE ratios of the last two to
+    the first two (the issue's one-sided test)."""
+
     from dataset import rows_of
 
     from edge.measure.correction import model_inputs
@@ -77,6 +81,7 @@ def by_arc(runs, config, cache, corrector) -> list[dict]:
     true = np.array([r["true_dbh_cm"] for r in rows])
     unc = np.array([r["uncorrected_dbh_cm"] for r in rows])
     circ = np.array([r["circle_dbh_cm"] for r in rows])
+    plain = np.array([r.get("plain_circle_dbh_cm", np.nan) for r in rows])
     arc = np.array([r["arc_deg"] for r in rows])
     x = np.stack([model_inputs(u, r) for u, r in zip(unc, rows, strict=True)])
     mu, _, _ = corrector.predict(x)
@@ -86,12 +91,15 @@ def by_arc(runs, config, cache, corrector) -> list[dict]:
         if not m.any():
             continue
         row: dict[str, float] = {"arc_low_deg": lo, "arc_high_deg": hi, "n": int(m.sum())}
-        for key, est in (("circle", circ), ("reconciled", unc), ("corrected", unc + mu)):
+        for key, est in (("plain", plain), ("circle", circ), ("reconciled", unc),
+                         ("corrected", unc + mu)):
             e = est[m] - true[m]
-            row[f"{key}_mae_cm"] = float(np.mean(np.abs(e)))
-            row[f"{key}_bias_cm"] = float(np.mean(e))
+            row[f"{key}_mae_cm"] = float(np.nanmean(np.abs(e)))
+            row[f"{key}_bias_cm"] = float(np.nanmean(e))
+        row["plain_failed"] = int(np.isnan(plain[m]).sum())
         for key in ("reconciled", "corrected"):
-            row[f"{key}_over_circle"] = row[f"{key}_mae_cm"] / row["circle_mae_cm"]
+            for base in ("plain", "circle"):
+                row[f"{key}_over_{base}"] = row[f"{key}_mae_cm"] / row[f"{base}_mae_cm"]
         out.append(row)
     return out
 
@@ -109,7 +117,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="per-observation table by circle-fit arc instead (one-sided views)")
     args = ap.parse_args(argv)
     base = EdgeConfig()
-    config = replace(base, measure=replace(base.measure, correction_enabled=False))
+    config = replace(base, measure=replace(base.measure, correction_enabled=False,
+                                           baseline_features=True))
     corrector = corrector_for(True, args.model)
     if args.by_arc:
         table = by_arc(args.runs, config, args.cache, corrector)
