@@ -39,8 +39,6 @@ def connected_labels(n: int, pairs: np.ndarray) -> tuple[int, np.ndarray]:
     return int(rank[-1]) + 1 if n else 0, rank[parent]
 
 
-
-
 def link_components(xy: np.ndarray, link_m: float, *, grid_from_points: int = GRID_FROM_POINTS
                     ) -> tuple[int, np.ndarray]:
     """Connected components of points (N, 2) (m) linked where at most ``link_m`` apart, as

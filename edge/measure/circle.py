@@ -204,8 +204,8 @@ def plain_circle_fit(xy: np.ndarray) -> tuple[float, float, float]:
     no robust loss, no lean and no edge offsets. xy: (N, 2) EN m; returns (cx, cy, r) m."""
     xy = _check_xy(xy)
     n = len(xy)
-    fit = fit_geometric(xy, np.zeros(n), 0.0, fit_kasa(xy), np.full(n, 0.01), loss="linear",
-                        lean_prior_sigma=1e-9)
+    # all points at the reference height: the lean moves no residual and its prior holds it at 0
+    fit = fit_geometric(xy, np.zeros(n), 0.0, fit_kasa(xy), np.full(n, 0.01), loss="linear")
     return float(fit.params[0]), float(fit.params[1]), fit.radius
 
 
