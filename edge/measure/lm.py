@@ -104,22 +104,20 @@ class _Problem:
         return jh.T @ jac, jac.T @ (w * r)
 
 
-def _rho_sum_and_weights(loss: str, q: np.ndarray, w_out: np.ndarray,
-                         h_out: np.ndarray | None = None) -> float:
+def _rho_sum_and_weights(loss: str, q: np.ndarray, w_out: np.ndarray, h_out: np.ndarray
+                         ) -> float:
     """sum(rho(q)) of scipy's losses (_loss_rho) at q = (residual / f_scale)^2 (N,), with the
-    IRLS weights rho'(q) (_loss_weights) written into w_out (N,) and, given h_out (N,), the
-    curvature weights (_loss_curvature). soft_l1 shares its square root, and sums s - 1 then
+    IRLS weights rho'(q) (_loss_weights) written into w_out (N,) and the curvature weights
+    (_loss_curvature) into h_out (N,). soft_l1 shares its square root, and sums s - 1 then
     doubles: doubling is exact, so each partial sum of numpy's pairwise sum is the same as for
     2 (s - 1), bit for bit."""
     if loss == "soft_l1":
         s = np.sqrt(1 + q)
         np.divide(1.0, s, out=w_out)
-        if h_out is not None:
-            np.divide(w_out, 1 + q, out=h_out)  # (1 + q)^-3/2
+        np.divide(w_out, 1 + q, out=h_out)  # (1 + q)^-3/2
         return 2.0 * np.add.reduce(s - 1)
     w_out[...] = _loss_weights(loss, q)
-    if h_out is not None:
-        h_out[...] = _loss_curvature(loss, q)
+    h_out[...] = _loss_curvature(loss, q)
     return np.add.reduce(_loss_rho(loss, q))  # rho.sum()
 
 

@@ -6,8 +6,8 @@ offline (edge.measure.correction.apply_correction, what measure_stem does with t
 on), are fused again by a fresh TreeMap in the pipeline's batches (one per measurement window).
 Trees are matched to truth.csv as `edge evaluate` does (lat/lon, 0.5 m gate) within --range of
 the path. Figures (cm): MAE, RMSE, R2, MRE (%), bias, and the 95 % DBH coverage. The row
-"circle_fit" fuses every observation's plain circle-fit DBH instead (the paper's geometric
-baseline, same weights and sigmas).
+"circle_fit" fuses every observation's circle-candidate DBH instead (the pipeline's robust
+circle fit, same weights and sigmas).
 
     python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
 
@@ -70,7 +70,6 @@ def by_arc(runs, config, cache, corrector) -> list[dict]:
     plain_circle_dbh_cm, from ``[measure] baseline_features``), the pipeline's circle fit, the
     reconciled (uncorrected) DBH and the corrected one, and the MAE ratios of the last two to
     the first two (the issue's one-sided test)."""
-
     from dataset import rows_of
 
     from edge.measure.correction import model_inputs
