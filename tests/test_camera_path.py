@@ -1,7 +1,10 @@
-"""The camera intake: which frames it decodes and detects, what it counts, its config; and the
-camera path through ``edge replay --camera on``."""
+"""The camera path's two halves: the intake (which frame each window takes, which are released
+undecoded, what it counts) and the frame detector (decoding at a reduced size, the score
+threshold, boxes back in original pixels); the camera config."""
 
 from __future__ import annotations
+
+from collections import Counter
 
 import cv2
 import numpy as np
@@ -10,7 +13,13 @@ import pytest
 from drivers.messages import CameraCalibration, CameraFrame
 from edge.errors import ConfigError, InputError
 from edge.perception.detection import Detection
-from edge.pipeline.camera import CameraIntake, CameraPathConfig, decode_frame, resolve_model
+from edge.pipeline.camera import (
+    CameraIntake,
+    CameraPathConfig,
+    FrameDetector,
+    decode_frame,
+    resolve_model,
+)
 from edge.pipeline.config import parse_config
 
 CAL = CameraCalibration(320, 200, 200.0, 200.0, 160.0, 100.0)
@@ -50,60 +59,74 @@ class GreyDetector:
                           score)]
 
 
-def test_only_the_frame_nearest_each_window_is_decoded_and_detected() -> None:
-    det = GreyDetector()
-    intake = CameraIntake(CameraPathConfig(enabled=True, score_threshold=0.0, decode_scale=2), det)
+def detect(config: CameraPathConfig, det, f: CameraFrame, counters: Counter | None = None):
+    seconds: Counter[str] = Counter()
+    found = FrameDetector(config, det).detect(f, Counter() if counters is None else counters,
+                                              seconds)
+    assert set(seconds) == ({"camera_decode", "camera_detect"} if found else {"camera_decode"})
+    return found
+
+
+def test_each_window_takes_the_frame_nearest_its_mid_time() -> None:
+    intake = CameraIntake(CameraPathConfig(enabled=True))
     for k in range(20):
         intake.push(frame(k))
-    got = intake.detections_for(T0 + 520_000_000)  # nearest: frame 5
-    assert got is not None and got.t_ns == T0 + 500_000_000
-    assert got.calibration == CAL and got.scale == 2
-    (d,) = got.detections
-    # decoded at half size, box back in pixels of the original image
-    assert det.shapes == [(100, 160, 3)]
-    assert d.box_xyxy == pytest.approx((0.0, 0.0, 160.0, 200.0), abs=2.0)
-    assert d.score == pytest.approx(55 / 255, abs=0.02)
-    assert intake.detections_for(T0 + 540_000_000) is got  # same frame: not detected again
-    got = intake.detections_for(T0 + 1_000_000_000)
-    assert got.t_ns == T0 + 1_000_000_000
-    assert len(det.shapes) == 2
-    assert intake.counters["frames_detected"] == 2
+    assert intake.frame_for(T0 + 520_000_000).sensor_ns == T0 + 500_000_000
+    assert intake.frame_for(T0 + 540_000_000).sensor_ns == T0 + 500_000_000  # the same again
+    assert intake.frame_for(T0 + 1_000_000_000).sensor_ns == T0 + 1_000_000_000
     assert intake.counters["frames_skipped"] == 5 + 4  # frames 0-4 and 6-9: never decoded
     intake.finish()
     assert intake.counters["frames_unused"] == 20 - 11
 
 
+def test_a_frame_is_decoded_at_the_reduced_size_and_its_boxes_are_in_original_pixels() -> None:
+    det = GreyDetector()
+    counters: Counter[str] = Counter()
+    config = CameraPathConfig(enabled=True, score_threshold=0.0, decode_scale=2)
+    got = detect(config, det, frame(5), counters)
+    assert got is not None and got.t_ns == T0 + 500_000_000
+    assert got.calibration == CAL and got.scale == 2
+    (d,) = got.detections
+    assert det.shapes == [(100, 160, 3)]
+    assert d.box_xyxy == pytest.approx((0.0, 0.0, 160.0, 200.0), abs=2.0)
+    assert d.score == pytest.approx(55 / 255, abs=0.02)
+    assert counters == {"frames_detected": 1, "detections": 1}
+
+
 def test_no_fresh_frame_undecodable_and_out_of_order_frames_are_counted() -> None:
-    intake = CameraIntake(CameraPathConfig(enabled=True, max_frame_age_s=0.03), GreyDetector())
-    assert intake.detections_for(T0) is None
+    config = CameraPathConfig(enabled=True, max_frame_age_s=0.03)
+    intake = CameraIntake(config)
+    assert intake.frame_for(T0) is None
     intake.push(frame(0))
-    intake.push(frame(1, data=b"\xff\xd8 not a jpeg"))
+    damaged = frame(1, data=b"\xff\xd8 not a jpeg")
+    intake.push(damaged)
     intake.push(frame(1))  # not newer than the last one
-    assert intake.detections_for(T0 + 50_000_000) is None  # 50 ms from both: too old
-    assert intake.detections_for(T0 + 100_000_000) is None  # the damaged one
+    assert intake.frame_for(T0 + 50_000_000) is None  # 50 ms from both: too old
+    assert intake.frame_for(T0 + 100_000_000) is damaged
     assert intake.counters["windows_without_frame"] == 2
-    assert intake.counters["frames_undecodable"] == 1
     assert intake.counters["frames_out_of_order"] == 1
+    counters: Counter[str] = Counter()
+    assert detect(config, GreyDetector(), damaged, counters) is None
+    assert counters == {"frames_undecodable": 1}
 
 
 def test_the_score_threshold_and_full_size_decoding() -> None:
     det = GreyDetector()
-    intake = CameraIntake(CameraPathConfig(score_threshold=0.5, decode_scale=1), det)
-    intake.push(frame(1))   # grey 15: score 0.06
-    intake.push(frame(12, data=jpeg(200)))
-    assert intake.detections_for(T0 + 100_000_000).detections == []
-    kept = intake.detections_for(T0 + 1_200_000_000).detections
+    config = CameraPathConfig(score_threshold=0.5, decode_scale=1)
+    counters: Counter[str] = Counter()
+    assert detect(config, det, frame(1), counters).detections == []  # grey 15: score 0.06
+    kept = detect(config, det, frame(12, data=jpeg(200)), counters).detections
     assert len(kept) == 1 and kept[0].score > 0.5
     assert det.shapes == [(200, 320, 3), (200, 320, 3)]
-    assert intake.counters["detections"] == 1
+    assert counters["detections"] == 1 and counters["frames_detected"] == 2
 
 
 def test_frames_older_than_the_buffer_expire() -> None:
-    intake = CameraIntake(CameraPathConfig(buffer_s=1.0), GreyDetector())
+    intake = CameraIntake(CameraPathConfig(buffer_s=1.0))
     for k in range(30):
         intake.push(frame(k))
     assert intake.counters["frames_expired"] == 30 - 11
-    assert intake.detections_for(T0) is None
+    assert intake.frame_for(T0) is None
 
 
 def test_png_frames_decode_at_full_size() -> None:
@@ -136,12 +159,9 @@ def test_auto_decode_scale_gives_the_detector_its_full_input_resolution() -> Non
 
     det = GreyDetector()
     det.layout = Layout()
-    intake = CameraIntake(CameraPathConfig(), det)
-    intake.push(frame(0, data=jpeg(200)))
-    (d,) = intake.detections_for(T0).detections
+    (d,) = detect(CameraPathConfig(), det, frame(0, data=jpeg(200))).detections
     assert det.shapes == [(50, 80, 3)]
     assert d.box_xyxy == pytest.approx((0.0, 0.0, 160.0, 200.0), abs=4.0)
     Layout.input_hw = (640, 640)  # larger than the frames: decoded at full size
-    intake.push(frame(5))
-    intake.detections_for(T0 + 500_000_000)
+    detect(CameraPathConfig(), det, frame(5))
     assert det.shapes[-1] == (200, 320, 3)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -64,9 +65,42 @@ class LabelDetections:
         return found
 
 
+class PidLoggingLabels(LabelDetections):
+    """LabelDetections that write the id of the process each detection runs in to a file."""
+
+    def __init__(self, sim_dir: Path, log: Path) -> None:
+        super().__init__(sim_dir)
+        self.log = log
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        with self.log.open("a") as f:
+            f.write(f"{os.getpid()}\n")
+        return super().detect(image)
+
+
+@pytest.mark.parametrize("in_flight", [1000, 0])  # every job sent at once / none sent
+def test_a_frame_is_detected_in_the_process_that_runs_its_window(sim, tmp_path, monkeypatch,
+                                                                in_flight) -> None:
+    """The detector runs with the window's stage: in the worker for the windows it runs (off
+    the LiDAR path's process), here for those this process runs; once per window's frame."""
+    log = tmp_path / "pids.txt"
+    monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)
+    out = run_replay(sim / "recording.mcap", tmp_path / "out", camera=True, progress=False,
+                     detector=PidLoggingLabels(sim, log), measure_workers=1)
+    pids = log.read_text().split()
+    camera = out.report["pipeline"]["camera"]
+    assert len(pids) == camera["frames_detected"] == out.report["pipeline"]["counters"][
+        "windows_camera"] > 10
+    here = str(os.getpid())
+    assert set(pids) == ({here} if in_flight == 0 else set(pids) - {here})
+    assert len(set(pids)) == 1
+
+
 def test_labelled_detections_select_stems_that_are_in_the_truth(sim, tmp_path) -> None:
     det = LabelDetections(sim)
-    out = run_replay(sim / "recording.mcap", tmp_path / "cam", camera=True, detector=det)
+    # in-process: the detector's own count of unknown images is this process's
+    out = run_replay(sim / "recording.mcap", tmp_path / "cam", camera=True, detector=det,
+                     measure_workers=0)
     assert det.unknown == 0
     counters = out.report["pipeline"]["counters"]
     camera = out.report["pipeline"]["camera"]
@@ -130,9 +164,10 @@ def test_camera_on_without_camera_images_is_an_input_error(tmp_path) -> None:
 @pytest.mark.parametrize("in_flight", [2, 0])  # 0: the worker gets none, the main process all
 def test_camera_windows_in_a_worker_or_taken_back_match_in_process(sim, tmp_path, monkeypatch,
                                                                    in_flight) -> None:
-    """The window stage with its frame's detections gives the same map in the worker, in this
-    process after the worker fell behind (``WindowQueue._collect`` takes the newest jobs not sent
-    yet), and in-process; the camera intake's counters (one detection per frame, in order) too."""
+    """The window stage with its frame, detected where the stage runs, gives the same map in
+    the worker, in this process after the worker fell behind (``WindowQueue._collect`` takes
+    the newest jobs not sent yet), and in-process; the camera counters (one detection per frame)
+    too."""
     rec = sim / "recording.mcap"
     inline = run_replay(rec, tmp_path / "inline", camera=True, progress=False, measure_workers=0)
     monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)

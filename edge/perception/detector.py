@@ -244,6 +244,11 @@ class OnnxDetector:
         self.layout = inspect_model(self.session, self.path)
         self._buffer = threading.local()  # each thread's input tensor, reused frame to frame
 
+    def __reduce__(self) -> tuple[type[OnnxDetector], tuple[str, DetectorConfig]]:
+        """Pickled as its model file and config: unpickled (in a window worker) it opens its
+        own session on the file."""
+        return OnnxDetector, (str(self.path), self.config)
+
     @property
     def names(self) -> dict[int, str]:
         return self.layout.names

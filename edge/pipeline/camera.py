@@ -1,9 +1,9 @@
-"""The camera intake: holds the encoded frames as they arrive and, for each LiDAR window, decodes
-and runs the stem detector on the one frame nearest the window's mid time (within
-``max_frame_age_s``); every other frame is dropped undecoded, so a 10 fps camera costs about two
-decodes and detections per second at the default five-sweep windows. The decoding and detection
-run on the intake's detector thread (``request``) while the pipeline finds the window's LiDAR
-stems: on a 2-core box that keeps them off the LiDAR path's critical path.
+"""The camera path's two halves. The intake (``CameraIntake``) holds the encoded frames as they
+arrive and gives each LiDAR window the one frame nearest its mid time (within
+``max_frame_age_s``); every other frame is released undecoded, so a 10 fps camera costs about
+two decodes and detections per second at the default five-sweep windows. ``FrameDetector``
+decodes and detects that frame as part of the window's stage (edge.pipeline.window_stage), so
+the detection runs where the window runs: in a worker process beside the LiDAR path, or here.
 
 Frames are JPEG or PNG (``CameraFrame.format``); JPEG is decoded at 1/``decode_scale`` of its
 size straight from the DCT (OpenCV's reduced modes), as the detector letterboxes to its input
@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter, deque
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -126,25 +125,65 @@ def decode_frame(frame: CameraFrame, scale: int) -> np.ndarray | None:
     return image
 
 
-class CameraIntake:
-    """Camera frames in (``push``), the detections of the frame for a window out
-    (``detections_for``)."""
+@dataclass(frozen=True)
+class FrameDetector:
+    """One frame's detections: the frame decoded (JPEG at 1/scale, see ``CameraPathConfig``),
+    the detector run on it, the scores below ``config.score_threshold`` dropped, the boxes
+    returned in pixels of the original image. It runs wherever the window's stage runs
+    (edge.pipeline.window_stage); pickled into a worker, an OnnxDetector opens its own session
+    there. ``image_size``: (width, height) px of frames that carry no calibration (the rig's)."""
 
-    def __init__(
-        self,
-        config: CameraPathConfig,
-        detector: Detector,
-        image_size: tuple[int, int] | None = None,
-    ) -> None:
-        """``image_size``: (width, height) px of frames that carry no calibration (the rig's)."""
+    config: CameraPathConfig
+    detector: Detector
+    image_size: tuple[int, int] | None = None
+
+    def detect(self, frame: CameraFrame, counters: Counter[str], seconds: Counter[str]
+               ) -> FrameDetections | None:
+        """The frame's detections; None where it is undecodable (counted
+        ``frames_undecodable`` and logged). Counts ``frames_detected`` and ``detections`` into
+        ``counters``, the seconds of ``camera_decode`` and ``camera_detect`` into ``seconds``."""
+        scale = self.decode_scale(frame)
+        start = time.perf_counter()
+        image = decode_frame(frame, scale)
+        decoded = time.perf_counter()
+        seconds["camera_decode"] += decoded - start
+        if image is None:
+            counters["frames_undecodable"] += 1
+            log.warning("camera frame %d (%s, %d bytes): undecodable, skipped", frame.sensor_ns,
+                        frame.format, len(frame.data))
+            return None
+        found = self.detector.detect(image)
+        seconds["camera_detect"] += time.perf_counter() - decoded
+        scale = scale if frame.format == "jpeg" else 1
+        kept = [_scaled(d, scale) for d in found if d.score >= self.config.score_threshold]
+        counters["frames_detected"] += 1
+        counters["detections"] += len(kept)
+        return FrameDetections(frame.sensor_ns, frame.calibration, kept, scale)
+
+    def decode_scale(self, frame: CameraFrame) -> int:
+        """The JPEG reduction for ``frame``: the config's, or (0, auto) the largest that still
+        gives the detector its full input resolution."""
+        if self.config.decode_scale:
+            return self.config.decode_scale
+        cal = frame.calibration
+        size = (cal.width, cal.height) if cal is not None else self.image_size
+        layout = getattr(self.detector, "layout", None)
+        input_hw = getattr(layout, "input_hw", None)
+        if size is None or input_hw is None:
+            return 1
+        r = min(input_hw[0] / size[1], input_hw[1] / size[0])  # the detector's letterbox scale
+        return max((s for s in _REDUCED if s * r <= 1.0), default=1)
+
+
+class CameraIntake:
+    """Camera frames in (``push``), the frame for a window out (``frame_for``): the encoded
+    frames are held until a window takes one or they are released undecoded."""
+
+    def __init__(self, config: CameraPathConfig) -> None:
         self.config = config
-        self.detector = detector
-        self.image_size = image_size
         self.counters: Counter[str] = Counter()
-        self.timings: Counter[str] = Counter()
         self._frames: deque[CameraFrame] = deque()
-        self._cache: FrameDetections | None = None
-        self._executor: ThreadPoolExecutor | None = None  # the detector thread, on first use
+        self._last: CameraFrame | None = None  # the frame the last window took
 
     def push(self, frame: CameraFrame) -> None:
         self.counters["frames"] += 1
@@ -157,78 +196,24 @@ class CameraIntake:
             self._frames.popleft()
             self.counters["frames_expired"] += 1
 
-    def detections_for(self, t_ns: int) -> FrameDetections | None:
-        """The detections of the frame nearest ``t_ns`` (int64 ns) within ``max_frame_age_s``,
-        decoding and detecting it once; None when there is no such frame (or it is
-        undecodable). Frames older than the chosen one are released."""
-        return self.request(t_ns).result()
-
-    def request(self, t_ns: int) -> DetectionRequest:
-        """``detections_for`` in two steps: the frame is chosen (and older ones released) now,
-        its decoding and detection start on the intake's detector thread, and the request's
-        ``result()`` waits for them (onnxruntime and OpenCV's decoder release the GIL, so the
-        caller's own work on the LiDAR window runs meanwhile). The outcome is the same as
-        ``detections_for``'s; requests must be resolved in the order they were made."""
+    def frame_for(self, t_ns: int) -> CameraFrame | None:
+        """The frame nearest ``t_ns`` (int64 ns) within ``max_frame_age_s`` (the last window's
+        frame included), or None (counted ``windows_without_frame``). Frames older than the
+        chosen one are released undecoded (``frames_skipped``)."""
         max_age = int(self.config.max_frame_age_s * 1e9)
         frame = self._nearest(t_ns)
-        cached = self._cache
-        if (
-            cached is not None
-            and abs(cached.t_ns - t_ns) <= max_age
-            and (frame is None or abs(cached.t_ns - t_ns) <= abs(frame.sensor_ns - t_ns))
-        ):
-            return DetectionRequest(self, None, None, cached)
+        last = self._last
+        if (last is not None and abs(last.sensor_ns - t_ns) <= max_age
+                and (frame is None or abs(last.sensor_ns - t_ns) <= abs(frame.sensor_ns - t_ns))):
+            return last
         if frame is None or abs(frame.sensor_ns - t_ns) > max_age:
             self.counters["windows_without_frame"] += 1
-            return DetectionRequest(self, None, None, None)
+            return None
         while self._frames and self._frames[0].sensor_ns < frame.sensor_ns:
             self._frames.popleft()
             self.counters["frames_skipped"] += 1
-        self._frames.popleft()
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="detector")
-        scale = self._scale(frame)
-        return DetectionRequest(self, frame, self._executor.submit(self._run, frame, scale), None)
-
-    def _run(self, frame: CameraFrame, scale: int) -> tuple[list[Detection] | None, int, float,
-                                                             float]:
-        """On the detector thread: (detections or None when undecodable, the decode scale,
-        decode seconds, detect seconds)."""
-        start = time.perf_counter()
-        image = decode_frame(frame, scale)
-        decoded = time.perf_counter()
-        if image is None:
-            return None, scale, decoded - start, 0.0
-        found = self.detector.detect(image)
-        return found, scale, decoded - start, time.perf_counter() - decoded
-
-    def _resolve(self, frame: CameraFrame, outcome: tuple) -> FrameDetections | None:
-        found, scale, decode_s, detect_s = outcome
-        self.timings["camera_decode"] += decode_s
-        if found is None:
-            self.counters["frames_undecodable"] += 1
-            log.warning("camera frame %d (%s, %d bytes): undecodable, skipped", frame.sensor_ns,
-                        frame.format, len(frame.data))
-            return None
-        scale = scale if frame.format == "jpeg" else 1
-        self.timings["camera_detect"] += detect_s
-        self.counters["frames_detected"] += 1
-        kept = [_scaled(d, scale) for d in found if d.score >= self.config.score_threshold]
-        self.counters["detections"] += len(kept)
-        self._cache = FrameDetections(frame.sensor_ns, frame.calibration, kept, scale)
-        return self._cache
-
-    def _scale(self, frame: CameraFrame) -> int:
-        if self.config.decode_scale:
-            return self.config.decode_scale
-        cal = frame.calibration
-        size = (cal.width, cal.height) if cal is not None else self.image_size
-        layout = getattr(self.detector, "layout", None)
-        input_hw = getattr(layout, "input_hw", None)
-        if size is None or input_hw is None:
-            return 1
-        r = min(input_hw[0] / size[1], input_hw[1] / size[0])  # the detector's letterbox scale
-        return max((s for s in _REDUCED if s * r <= 1.0), default=1)
+        self._last = self._frames.popleft()
+        return frame
 
     def _nearest(self, t_ns: int) -> CameraFrame | None:
         if not self._frames:
@@ -239,44 +224,6 @@ class CameraIntake:
     def finish(self) -> None:
         self.counters["frames_unused"] += len(self._frames)
         self._frames.clear()
-        self.close()
-
-    def close(self) -> None:
-        """Stop the detector thread (after the detection in progress; idempotent)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
-            self._executor = None
-
-
-@dataclass
-class DetectionRequest:
-    """A frame chosen by ``CameraIntake.request``: its detections once ``result()`` is called
-    (``ready``: known without a frame to detect: the cached one, or None)."""
-
-    intake: CameraIntake
-    frame: CameraFrame | None
-    future: Future | None
-    ready: FrameDetections | None
-
-    def done(self) -> bool:
-        """Whether ``result()`` returns without waiting for the detector thread."""
-        return self.future is None or self.future.done()
-
-    def shot(self) -> tuple[int, CameraCalibration | None] | None:
-        """(exposure time ns, calibration) of the frame whose detections ``result()`` gives,
-        known before them; None where there is no frame for the window."""
-        if self.frame is not None:
-            return self.frame.sensor_ns, self.frame.calibration
-        if self.ready is not None:
-            return self.ready.t_ns, self.ready.calibration
-        return None
-
-    def result(self) -> FrameDetections | None:
-        if self.future is None or self.frame is None:
-            return self.ready
-        future, self.future = self.future, None
-        self.ready = self.intake._resolve(self.frame, future.result())
-        return self.ready
 
 
 def _scaled(det: Detection, scale: int) -> Detection:

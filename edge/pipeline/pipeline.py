@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from edge.measure.types import Rejection, StemObservation
 from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
 from edge.perception.projection import CameraView
-from edge.pipeline.camera import CameraIntake, load_detector
+from edge.pipeline.camera import CameraIntake, FrameDetector, load_detector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
@@ -99,13 +100,24 @@ class Pipeline:
         self.resume_windows = 0
         self._assembled = 0  # windows the LiDAR intake completed (fused or not)
         lidar = rig.lidar
+        self.camera: CameraIntake | None = None
+        frame_detector = None
+        if c.camera.enabled:
+            if rig.camera is None:
+                raise InputError(
+                    "camera path on, but the rig has no [camera] section (its mount and "
+                    "intrinsics); add one to rig.toml or use --camera off"
+                )
+            self.camera = CameraIntake(c.camera)
+            frame_detector = FrameDetector(c.camera, detector or load_detector(c.camera),
+                                           (rig.camera.width, rig.camera.height))
         self.settings = WindowSettings(
             stems=c.stems, association=c.camera.association,
             keep_lidar_in_view=c.camera.keep_lidar_in_view, measure=c.measure,
             range_sigma_m=lidar.effective_range_sigma_m, angle_sigma_rad=c.pose.angle_sigma_rad,
             extrinsic_sigma_xyz_m=lidar.sigma_xyz_m,
             extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
-            gnss_bias_fraction=c.pose.gnss_bias_fraction,
+            gnss_bias_fraction=c.pose.gnss_bias_fraction, camera=frame_detector,
         )
         self.window_queue = WindowQueue(self.settings, measure_workers, max_pending=max_pending,
                                         split=split_windows, fuse=self._fuse,
@@ -113,18 +125,6 @@ class Pipeline:
         #: with workers, message counts wait for the next window (so a checkpoint's counters
         #: are those at that window's assembly, as without them)
         self._msg_counters: Counter[str] = Counter() if measure_workers else self.counters
-        self.camera: CameraIntake | None = None
-        if c.camera.enabled:
-            if rig.camera is None:
-                raise InputError(
-                    "camera path on, but the rig has no [camera] section (its mount and "
-                    "intrinsics); add one to rig.toml or use --camera off"
-                )
-            self.camera = CameraIntake(
-                c.camera,
-                detector or load_detector(c.camera),
-                (rig.camera.width, rig.camera.height),
-            )
 
     @property
     def site(self) -> SiteFrame | None:
@@ -163,7 +163,6 @@ class Pipeline:
         self.close()
         if self.camera is not None:
             self.camera.finish()
-            self.timings.update(self.camera.timings)  # camera_decode, camera_detect (s)
 
     def counter_report(self) -> dict[str, object]:
         """Every stage's counters, sorted by name: report.json's ``pipeline`` section (the same in
@@ -191,10 +190,8 @@ class Pipeline:
         return self.window_queue.poll()
 
     def close(self) -> None:
-        """Stop the measurement workers and the detector thread (``finish`` does; idempotent).
-        Results not yet folded are dropped."""
-        if self.camera is not None:
-            self.camera.close()
+        """Stop the measurement workers (``finish`` does; idempotent). Results not yet folded
+        are dropped."""
         self.window_queue.close()
 
     def _process(self, window: Window) -> None:
@@ -207,21 +204,18 @@ class Pipeline:
             self.windows += 1
             self.window_t_ns = window.t_last_ns
             return
-        self.window_queue.detections_first()  # the camera intake resolves requests in order
         self.window_queue.add(self._prepare(window))
 
     def _prepare(self, window: Window) -> PendingWindow:
         """A window's job for ``run_window``: its points near the stem heights with their ground
         (from this process's ground map), the pose at its mid time and, where it has a camera
-        frame, the camera's view at the frame (its detections are added when they are in:
-        ``WindowQueue``). What this process counts for the window goes into the pending entry,
-        applied when it is fused."""
+        frame with a pose, the frame (detected where the job runs) and the camera's view at
+        it. What this process counts for the window goes into the pending entry, applied when
+        it is fused."""
         counters: Counter[str] = Counter()
         if self._msg_counters is not self.counters:
             counters.update(self._msg_counters)
             self._msg_counters.clear()
-        # the window's frame is decoded and detected on the detector thread meanwhile
-        request = self.camera.request(window.t_mid_ns) if self.camera is not None else None
         start = time.perf_counter()
         # the finder and the association never look at the other points (ground, crowns,
         # points over unknown ground): a subset in the same order gives the same candidates
@@ -229,13 +223,15 @@ class Pipeline:
         pose = self.track.at(np.array([window.t_mid_ns]))
         job = WindowJob(window.t_mid_ns, window.xyz[keep], window.sensor_xyz[keep],
                         window.sweep[keep], gz, pose.cov_en[0], float(pose.heading_sigma_rad[0]))
-        # the view from the pose track as it is now (the frame's time and calibration are
-        # known before its detections)
-        view = None
-        if request is not None and (shot := request.shot()) is not None:
-            view = self._camera_view(*shot)
+        frame = self.camera.frame_for(window.t_mid_ns) if self.camera is not None else None
+        if frame is not None:
+            view = self._camera_view(frame.sensor_ns, frame.calibration)
+            if view is None:
+                counters["camera_frame_no_pose"] += 1
+            else:
+                job = replace(job, view=view, frame=frame)
         self.timings["prepare"] += time.perf_counter() - start
-        return PendingWindow(window.t_last_ns, counters, job=job, request=request, view=view)
+        return PendingWindow(window.t_last_ns, counters, job=job)
 
     def _fuse(self, pending: PendingWindow) -> None:
         """One window into the map: its counts, its rejections and its observations."""
@@ -247,6 +243,8 @@ class Pipeline:
         self.counters.update(done.counters)
         self.rejections.update(done.rejections)
         self.timings.update(done.seconds)
+        if self.camera is not None:
+            self.camera.counters.update(done.camera)
         if done.bias_cov is None:
             return
         found: list[StemObservation] = []
@@ -264,8 +262,8 @@ class Pipeline:
     def _camera_view(self, t_ns: int, calibration: CameraCalibration | None
                      ) -> CameraView | None:
         """The camera's pose in the site frame at a frame's exposure middle ``t_ns``; None where
-        the pose track does not cover it (counted as ``camera_frame_no_pose`` where the frame
-        decodes)."""
+        the pose track does not cover it (the frame is then not detected: counted as
+        ``camera_frame_no_pose``)."""
         pose = self.track.at(np.array([t_ns]))
         if not pose.valid[0]:
             return None

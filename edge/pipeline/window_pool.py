@@ -92,7 +92,8 @@ class WindowPool:
     A job is pickled in the caller and written to the worker by the pool's writer thread: a
     window's points are several times a pipe's buffer, and the worker reads the next job only
     when it is done with the last, so the caller never waits for it. ``close`` stops the
-    worker (idempotent)."""
+    worker (idempotent). ``replies``: the results (or errors) set so far, each counted once
+    its Future is done."""
 
     def __init__(self, settings: WindowSettings,
                  start: Literal["auto", "fork", "spawn"] = "auto") -> None:
@@ -105,6 +106,7 @@ class WindowPool:
         else:
             self._proc, self._in, self._out = _spawn_worker()
         self._futures: deque[Future[WindowResult]] = deque()
+        self.replies = 0
         self._lock = threading.Lock()
         self._closed = False
         self._outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
@@ -153,12 +155,14 @@ class WindowPool:
                 future.set_result(value)
             else:
                 future.set_exception(value)
+            self.replies += 1  # after the Future is done: a poller that sees it finds it done
         code = self._proc.wait()
         with self._lock:
             left, self._futures = list(self._futures), deque()
         for future in left:
             future.set_exception(WindowWorkerError(
                 f"the window worker exited (status {code}) with a window unprocessed"))
+            self.replies += 1
 
     def close(self) -> None:
         with self._lock:

@@ -1,11 +1,8 @@
 """The windows between their preparation and their fusion: where each window's job runs (in this
 process, in a worker of edge.pipeline.window_pool, or in parts in both) and the order its result
-is fused in (window order, so the map is the same wherever the jobs ran).
-
-A window's camera detections may still be running on the camera intake's detector thread when
-its job is queued: the job waits (``PendingWindow.request`` and ``view``) until they are in, and
-holds back those after it. The camera intake resolves its requests in order, so the queue does
-too.
+is fused in (window order, so the map is the same wherever the jobs ran). A window's camera
+frame travels in its job and is detected where the job runs (a split window's here, before its
+parts are sent: they share the detections).
 """
 
 from __future__ import annotations
@@ -17,8 +14,6 @@ from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
-from edge.perception.projection import CameraView
-from edge.pipeline.camera import DetectionRequest
 from edge.pipeline.window_pool import WindowPool, WindowWorkerError
 from edge.pipeline.window_stage import (
     WindowJob,
@@ -26,6 +21,7 @@ from edge.pipeline.window_stage import (
     WindowSettings,
     merge_parts,
     run_window,
+    with_detections,
 )
 
 log = logging.getLogger(__name__)
@@ -35,16 +31,13 @@ log = logging.getLogger(__name__)
 class PendingWindow:
     """A window between its job and its fusion: what the pipeline counted for it (applied when
     it is fused, before the job's own counts), its job (until it runs or is sent), and the job's
-    result or, sent to a worker, its Future. A job whose camera frame is still being detected
-    waits with the ``request`` and the camera's ``view`` until the detections are in."""
+    result or, sent to a worker, its Future."""
 
     t_last_ns: int
     counters: Counter[str]
     result: WindowResult | None = None
     future: Future[WindowResult] | None = None
     job: WindowJob | None = None
-    request: DetectionRequest | None = None
-    view: CameraView | None = None
 
 
 class WindowQueue:
@@ -72,16 +65,11 @@ class WindowQueue:
         self._pools = [WindowPool(settings) for _ in range(workers)]
         self._pending: deque[PendingWindow] = deque()
         self._sent = 0  # jobs submitted to the workers (round robin)
+        self._replies = 0  # the workers' replies when ``poll`` last looked
 
     def __len__(self) -> int:
         """Windows waiting for their result or their fusion."""
         return len(self._pending)
-
-    def detections_first(self) -> None:
-        """Complete the waiting jobs with their detections (before the next window asks the
-        camera intake for a frame: it resolves requests in order)."""
-        for pending in self._pending:
-            self._complete(pending, block=True)
 
     def add(self, pending: PendingWindow) -> None:
         """Run or queue a window's job (see the class doc)."""
@@ -92,13 +80,18 @@ class WindowQueue:
         self._pending.append(pending)
         if self.split and len(self._pending) == 1:
             self._run_split(pending)
-        self._send(block=False)
+        self._send()
         self._collect(block_above=self.max_pending)
 
     def poll(self) -> int:
         """Send what can be sent and fuse the windows whose results are in; returns the windows
-        fused."""
-        self._send(block=False)
+        fused. Nothing changes between two replies of the workers (``add`` sends and fuses
+        what it can itself), so a poll without a new reply returns at once."""
+        replies = sum(pool.replies for pool in self._pools)
+        if replies == self._replies:
+            return 0
+        self._replies = replies
+        self._send()
         return self._collect(block_above=None)
 
     def drain(self) -> None:
@@ -112,17 +105,14 @@ class WindowQueue:
         self._pools = []
         self._pending.clear()
 
-    def _send(self, block: bool) -> None:
+    def _send(self) -> None:
         """Submit the queued windows' jobs to the workers, in window order, while fewer than
-        ``IN_FLIGHT_PER_WORKER`` per worker are in flight; a job whose frame is still being
-        detected waits (``block``: for the detections) and holds back those after it."""
+        ``IN_FLIGHT_PER_WORKER`` per worker are in flight."""
         in_flight = sum(p.future is not None and not p.future.done() for p in self._pending)
         for pending in self._pending:
             if pending.job is None:
                 continue
             if in_flight >= self.IN_FLIGHT_PER_WORKER * len(self._pools):
-                return
-            if not self._complete(pending, block):
                 return
             self._sent += 1
             pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
@@ -130,19 +120,24 @@ class WindowQueue:
             in_flight += 1
 
     def _run_here(self, pending: PendingWindow) -> None:
-        """Run a window's job in this process, its detections first (only the newest window's
-        can be outstanding: ``detections_first`` resolved the others)."""
-        self._complete(pending, block=True)
+        """Run a window's job in this process."""
         job, pending.job = pending.job, None
         assert job is not None
         pending.result = self._result_of(pending, lambda: run_window(job, self.settings))
 
     def _run_split(self, pending: PendingWindow) -> None:
         """Run a window's job in parts, the first here while the workers run the others (none
-        of them has another job: nothing else is waiting), and join their results."""
-        self._complete(pending, block=True)
+        of them has another job: nothing else is waiting), and join their results. Its frame
+        is detected here first, for all parts."""
         job, pending.job = pending.job, None
         assert job is not None
+        camera: Counter[str] = Counter()
+        seconds: Counter[str] = Counter()
+        try:
+            job = with_detections(job, self.settings, camera, seconds)
+        except Exception as exc:
+            pending.result = self._failed(pending, exc)
+            return
         n = 1 + len(self._pools)
         futures = [pool.submit(replace(job, part=(k, n))) for k, pool in enumerate(self._pools, 1)]
         here = self._result_of(pending, lambda: run_window(replace(job, part=(0, n)),
@@ -152,6 +147,8 @@ class WindowQueue:
         self._timings["worker_wait"] += time.perf_counter() - start
         failed = [p for p in parts if p.counters["windows_failed"]]
         pending.result = failed[0] if failed else merge_parts(parts)
+        pending.result.camera.update(camera)
+        pending.result.seconds.update(seconds)
         self.windows_split += 1
 
     def _result_of(self, pending: PendingWindow, result: Callable[[], WindowResult]
@@ -164,30 +161,14 @@ class WindowQueue:
         except WindowWorkerError:
             raise
         except Exception as exc:
-            log.error("window ending at %d ns: the window stage failed (%s: %s); window skipped",
-                      pending.t_last_ns, type(exc).__name__, exc)
-            return WindowResult(Counter(windows_failed=1), Counter(), [], None, Counter())
+            return self._failed(pending, exc)
 
-    def _complete(self, pending: PendingWindow, block: bool) -> bool:
-        """Complete the job of ``pending`` with its frame's detections (where the frame
-        decoded and had a pose); False where they are not in and ``block`` is false."""
-        request = pending.request
-        if request is None:
-            return True
-        if not block and not request.done():
-            return False
-        pending.request = None
-        frame = request.result()
-        if frame is None:
-            return True
-        if pending.view is None:
-            pending.counters["camera_frame_no_pose"] += 1
-            return True
-        assert pending.job is not None
-        pending.job = replace(pending.job, view=pending.view, detections=frame.detections,
-                              mask_scale=frame.scale)
-        pending.view = None
-        return True
+    @staticmethod
+    def _failed(pending: PendingWindow, exc: Exception) -> WindowResult:
+        """A failed window's result (logged; counted ``windows_failed``; measures nothing)."""
+        log.error("window ending at %d ns: the window stage failed (%s: %s); window skipped",
+                  pending.t_last_ns, type(exc).__name__, exc)
+        return WindowResult(Counter(windows_failed=1), Counter(), [], None, Counter())
 
     def _collect(self, block_above: int | None) -> int:
         """Fuse finished windows from the front of the queue; with ``block_above``, wait for
@@ -204,7 +185,7 @@ class WindowQueue:
                 unsent = [p for p in self._pending if p.job is not None]
                 if unsent:
                     self._run_here(unsent[-1])
-                    self._send(block=False)
+                    self._send()
                     continue
             if head.future is not None:
                 start = time.perf_counter()

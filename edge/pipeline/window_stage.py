@@ -5,15 +5,17 @@ height) and the camera frame's detections to the measured observations.
 ``run_window`` is what the pipeline runs for each window: in-process, or in a worker process
 (edge.pipeline.window_pool) while the pipeline's own process reads, decodes and deskews the next
 windows. It depends only on its ``WindowJob`` and the run's ``WindowSettings``, so both places
-give the same result bit for bit. Nothing here imports the camera decoder or the detector: a
-worker loads the stem finder, the association and the measurement only.
+give the same result bit for bit. A window with a camera frame has it decoded and detected here
+first (``with_detections``; the settings carry the detector), so the detector runs beside the
+LiDAR path too.
 """
 
 from __future__ import annotations
 
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,6 +28,10 @@ from edge.perception.detection import Detection
 from edge.perception.lidar_stems import LidarStemConfig, find_stems
 from edge.perception.projection import CameraView
 
+if TYPE_CHECKING:
+    from drivers.messages import CameraFrame
+    from edge.pipeline.camera import FrameDetector
+
 Result = StemObservation | Rejection
 
 
@@ -34,7 +40,8 @@ class WindowSettings:
     """What every window of a run is processed with: the stem finder's, the association's and
     the measurement's configs, and the LiDAR's noise terms (from the rig: range sigma m, beam
     angle sigma rad, extrinsic sigmas m / rad) that each candidate carries into its budget;
-    ``gnss_bias_fraction``: the share of the pose covariance treated as a common bias."""
+    ``gnss_bias_fraction``: the share of the pose covariance treated as a common bias;
+    ``camera``: the camera path's frame detector (None: the camera path is off)."""
 
     stems: LidarStemConfig
     association: AssociationConfig
@@ -45,6 +52,7 @@ class WindowSettings:
     extrinsic_sigma_xyz_m: tuple[float, float, float]
     extrinsic_sigma_rpy_rad: tuple[float, float, float]
     gnss_bias_fraction: float
+    camera: FrameDetector | None = None
 
     def height_span_m(self) -> tuple[float, float]:
         """(low, high) m above the ground: every band and column the finder and the
@@ -60,9 +68,10 @@ class WindowJob:
     each point's firing (N, 3), each point's sweep within the window (N,) and the ground under
     it (N,) m; the base pose's horizontal covariance (2, 2) m^2 and heading sigma (rad) at the
     window's mid time ``t_mid_ns``; and, where the window has a camera frame with a pose, the
-    camera's view and the frame's detections (boxes in original pixels, masks at
-    1/``mask_scale``). ``part`` (k, n): measure only the k-th of n consecutive parts of the
-    window's candidates (every part finds them all; ``merge_parts`` joins the parts' results)."""
+    camera's view and either the encoded ``frame`` (detected by ``with_detections``) or its
+    detections (boxes in original pixels, masks at 1/``mask_scale``). ``part`` (k, n): measure
+    only the k-th of n consecutive parts of the window's candidates (every part finds them all;
+    ``merge_parts`` joins the parts' results)."""
 
     t_mid_ns: int
     xyz: np.ndarray
@@ -72,6 +81,7 @@ class WindowJob:
     pose_cov_en: np.ndarray
     heading_sigma_rad: float
     view: CameraView | None = None
+    frame: CameraFrame | None = None
     detections: list[Detection] = field(default_factory=list)
     mask_scale: int = 1
     part: tuple[int, int] = (0, 1)
@@ -81,42 +91,66 @@ class WindowJob:
 class WindowResult:
     """What a window gives: its counts and rejections by reason (the stem finder's, the
     association's, then the measurement's), the measurement results in candidate order, the
-    GNSS bias covariance its observations share (None: the window had no candidates), and the
-    seconds of each part (``stems``, ``association``, ``measure``)."""
+    GNSS bias covariance its observations share (None: the window had no candidates), the
+    seconds of each part (``camera_decode``, ``camera_detect``, ``stems``, ``association``,
+    ``measure``) and the camera detection's counts (the camera intake's: ``frames_detected``,
+    ``detections``, ``frames_undecodable``)."""
 
     counters: Counter[str]
     rejections: Counter[str]
     results: list[Result]
     bias_cov: np.ndarray | None
     seconds: Counter[str]
+    camera: Counter[str] = field(default_factory=Counter)
 
 
 def run_window(job: WindowJob, settings: WindowSettings) -> WindowResult:
-    """The window's stem candidates (LiDAR finder, camera association), measured."""
+    """The window's stem candidates (LiDAR finder, camera association with its frame's
+    detections), measured."""
     counters: Counter[str] = Counter()
     rejections: Counter[str] = Counter()
     seconds: Counter[str] = Counter()
+    camera: Counter[str] = Counter()
+    job = with_detections(job, settings, camera, seconds)
     points = stem_points(job, settings, counters, rejections, seconds)
     if not points:
-        return WindowResult(counters, rejections, [], None, seconds)
+        return WindowResult(counters, rejections, [], None, seconds, camera)
     k, n = job.part
     start = time.perf_counter()
     results = [measure_stem(p, settings.measure)
                for p in points[len(points) * k // n:len(points) * (k + 1) // n]]
     seconds["measure"] += time.perf_counter() - start
-    return WindowResult(counters, rejections, results, points[0].pose_bias_cov_en, seconds)
+    return WindowResult(counters, rejections, results, points[0].pose_bias_cov_en, seconds,
+                        camera)
+
+
+def with_detections(job: WindowJob, settings: WindowSettings, camera: Counter[str],
+                    seconds: Counter[str]) -> WindowJob:
+    """``job`` with its frame's detections in place of the frame (decoded and detected here by
+    ``settings.camera``; counts into ``camera``, seconds into ``seconds``); an undecodable
+    frame leaves the window to the LiDAR-only finder. A job without a frame is returned as
+    it is."""
+    if job.frame is None:
+        return job
+    assert settings.camera is not None  # the pipeline attaches frames with the camera path on
+    found = settings.camera.detect(job.frame, camera, seconds)
+    if found is None:
+        return replace(job, frame=None, view=None)
+    return replace(job, frame=None, detections=found.detections, mask_scale=found.scale)
 
 
 def merge_parts(parts: list[WindowResult]) -> WindowResult:
     """The whole window's result from those of its parts 0..n-1 (``WindowJob.part``), in order:
     the counts, rejections and stem-finding seconds of the first (every part finds the same
-    candidates), every part's measurements and measurement seconds."""
+    candidates, from the same detections: the parts' jobs carry no frame), every part's
+    measurements and measurement seconds."""
     first = parts[0]
     seconds = Counter(first.seconds)
     for part in parts[1:]:
         seconds["measure"] += part.seconds["measure"]
     return WindowResult(first.counters, first.rejections,
-                        [r for part in parts for r in part.results], first.bias_cov, seconds)
+                        [r for part in parts for r in part.results], first.bias_cov, seconds,
+                        first.camera)
 
 
 def stem_points(
