@@ -112,3 +112,97 @@ def test_a_fit_without_its_inlier_mask_is_the_same_fit(max_fits: int) -> None:
     assert keep is not None and keep.shape == (n,) and none is None
     for f in ("params", "cov", "cov_nominal", "cov_common", "residuals", "weights"):
         assert _same(getattr(a, f), getattr(b, f)), f
+
+
+def test_segment_medians_are_each_segments_median() -> None:
+    from edge.measure.extreme import _segment_median
+
+    seg = RNG.integers(0, 9, 300)
+    seg[:9] = np.arange(9)  # every segment present, one of them a single value
+    seg[seg == 4] = 5
+    seg[0] = 4
+    values = RNG.normal(0, 2, 300)
+    values[np.flatnonzero(seg == 7)[2]] = np.nan
+    got = _segment_median(values, seg, 9)
+    for k in range(9):
+        want = arrays.median(values[seg == k])
+        assert (np.isnan(got[k]) and np.isnan(want)) or got[k] == want
+
+
+def _rings_one_by_one(xy, sensor_xy, rings, centre, range_sigma, div, exit_w, min_pts, occ):
+    """The extreme-points rings estimated ring by ring, written out plainly (the oracle of the
+    all-rings-at-once _ring_silhouettes)."""
+    from edge.measure.extreme import footprint_half_width_m
+
+    out = []
+    for ring in np.unique(rings):
+        sel = np.flatnonzero(rings == ring)
+        if len(sel) < min_pts:
+            continue
+        s_k = sensor_xy[sel].mean(axis=0)
+        v = xy[sel] - s_k
+        c = (centre - s_k) / np.linalg.norm(centre - s_k)
+        az = np.arctan2(c[0] * v[:, 1] - c[1] * v[:, 0], v @ c)
+        step = np.median(np.diff(np.sort(az)))
+        rng = np.linalg.norm(v, axis=1)
+        r_edge = 0.5 * (rng[az.argmin()] + rng[az.argmax()])
+        w_ang = footprint_half_width_m(r_edge, exit_w, div) / r_edge
+        half = 0.5 * (az.max() - az.min() + step) - 0.5 * w_ang
+        bis = 0.5 * (az.max() + az.min())
+        a = az - bis
+        central = np.abs(a) < 0.7 * half
+        if not 0 < half < 1.2 or central.sum() < 2:
+            continue
+        s = np.sin(half)
+        d = np.median(rng[central] / (np.cos(a[central])
+                                      - np.sqrt(np.maximum(s**2 - np.sin(a[central]) ** 2, 0))))
+        rho_f = d * (1 - s)
+        r = rho_f * s / (1 - s)
+        vo = occ - s_k
+        az_o = np.arctan2(c[0] * vo[:, 1] - c[1] * vo[:, 0], vo @ c)
+        front = np.linalg.norm(vo, axis=1) < rho_f - 3 * range_sigma
+        lo, hi = az.min(), az.max()
+        edge = ((az_o > lo - 3 * step) & (az_o < lo + step)) | ((az_o > hi - step)
+                                                                 & (az_o < hi + 3 * step))
+        if (front & edge).any():
+            continue
+        u = np.array([c[0] * np.cos(bis) - c[1] * np.sin(bis),
+                      c[0] * np.sin(bis) + c[1] * np.cos(bis)])
+        out.append((r, *(s_k + (rho_f + r) * u), step, half, rho_f, rho_f + r, central.sum(),
+                    w_ang))
+    return np.array(out).reshape(-1, 9)
+
+
+def test_all_rings_at_once_are_the_rings_one_by_one() -> None:
+    """The extreme-points rings (edge.measure.extreme._ring_silhouettes, vectorised over the
+    rings) against a ring-by-ring computation: the same rings kept, the same estimates up to
+    rounding; rings too short, with too few central points and occluded at an edge left out."""
+    from edge.measure.extreme import _ring_silhouettes
+
+    centre, radius = np.array([4.0, 1.0]), 0.17
+    xy, sensor, rings = [], [], []
+    for ring in range(12):
+        s_k = np.array([0.1 * ring - 0.5, -0.2])  # a sensor moving between sweeps
+        to_c = centre - s_k
+        half = np.arcsin(radius / np.linalg.norm(to_c))
+        n = 2 if ring == 3 else int(RNG.integers(8, 30))  # ring 3: too short
+        ang = np.arctan2(to_c[1], to_c[0]) + np.linspace(-half, half, n) * 0.98
+        rho = np.linalg.norm(to_c) - radius + RNG.normal(0, 0.003, n) + 0.01 * np.abs(
+            np.linspace(-1, 1, n))
+        xy.append(s_k + rho[:, None] * np.c_[np.cos(ang), np.sin(ang)])
+        sensor.append(np.tile(s_k, (n, 1)) + RNG.normal(0, 1e-4, (n, 2)))
+        rings.append(np.full(n, 10 * ring + 3))
+    xy, sensor, rings = np.concatenate(xy), np.concatenate(sensor), np.concatenate(rings)
+    # an occluder in front of ring 5's lower edge, as seen from its sensor
+    s5 = sensor[rings == 53].mean(axis=0)
+    edge5 = xy[rings == 53][0]
+    occ = np.array([s5 + 0.6 * (edge5 - s5), [9.0, 9.0]])
+    for occluders, kept in ((occ[1:], 12 - 1), (occ, None)):  # ring 3 is too short
+        args = (xy, sensor, rings, centre, 0.01, 0.003, 0.0127, 3, occluders)
+        got = np.column_stack([np.asarray(v, float).reshape(len(v), -1)
+                               for v in _ring_silhouettes(*args)])
+        want = _rings_one_by_one(*args)
+        # without the occluder all rings long enough are kept; with it, those it hides
+        assert len(want) == kept if kept else 0 < len(want) < 12 - 1
+        assert got.shape == want.shape
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.measure.arrays import median, norm
+from edge.measure.arrays import median
 from edge.measure.errors import MeasureError
 
 __all__ = [
@@ -176,87 +176,22 @@ def extreme_points_diameter(
     rings come from (their azimuth quantisation phases are independent). Raises MeasureError
     without a usable ring.
     """
-    occ = np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float)
-    radii, centres, steps, halves, fronts, dists, widen = [], [], [], [], [], [], []
-    n_central: list[int] = []
-    order = np.argsort(rings, kind="stable")
-    r_sorted = np.asarray(rings)[order]
-    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
-    ends = np.concatenate([starts[1:], [len(order)]])
-    for lo_i, hi_i in zip(starts, ends, strict=True):
-        if hi_i - lo_i < min_ring_points:
-            continue
-        sel = order[lo_i:hi_i]
-        # the ring's mean sensor position (np.add.reduce: .sum() without its Python wrapper)
-        s_k = np.add.reduce(sensor_xy[sel], axis=0) / len(sel)
-        v = xy[sel] - s_k
-        c_dir = centre_guess - s_k
-        c_dir = c_dir / max(norm(c_dir), 1e-9)
-        c0, c1 = c_dir.tolist()
-        az = np.arctan2(c0 * v[:, 1] - c1 * v[:, 0], v @ c_dir)
-        az_sorted = np.sort(az)
-        step = median(az_sorted[1:] - az_sorted[:-1])  # np.diff's subtraction
-        # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
-        vv = v * v
-        rng_all = np.sqrt(vv[:, 0] + vv[:, 1])
-        rng_edge = float(0.5 * (rng_all[az.argmin()] + rng_all[az.argmax()]))
-        w_ang = float(footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad)
-                      ) / max(rng_edge, 1e-3)
-        az_lo, az_hi = float(az_sorted[0]), float(az_sorted[-1])
-        half = 0.5 * (az_hi - az_lo + step) - 0.5 * w_ang
-        if not (0 < half < 1.2):
-            continue
-        bis = 0.5 * (az_hi + az_lo)
-        s = np.sin(half)
-        # each point's range at angle a from the bisector gives the centre distance d:
-        # rho = d (cos a - sqrt(sin^2 theta - sin^2 a)); the median over the central 70 % of the
-        # silhouette is unbiased by range noise (a minimum range is not)
-        a = az - bis
-        central = np.abs(a) < 0.7 * half
-        n_c = int(np.count_nonzero(central))
-        if n_c < 2:
-            continue
-        rng = rng_all[central]
-        ac = a[central]
-        d_i = rng / (np.cos(ac) - np.sqrt(np.maximum(s**2 - np.sin(ac) ** 2, 0.0)))
-        d_k = median(d_i)
-        rho_f = d_k * (1 - s)
-        r = rho_f * s / (1 - s)
-        if len(occ):
-            vo = occ - s_k
-            az_o = np.arctan2(c0 * vo[:, 1] - c1 * vo[:, 0], vo @ c_dir)
-            vvo = vo * vo  # np.linalg.norm(vo, axis=1), the same sums
-            front = np.sqrt(vvo[:, 0] + vvo[:, 1]) < rho_f - 3 * range_sigma_m
-            lo, hi = az_lo, az_hi
-            near_edge = ((az_o > lo - 3 * step) & (az_o < lo + step)) | (
-                (az_o > hi - step) & (az_o < hi + 3 * step))
-            if np.any(front & near_edge):
-                continue
-        ca, sa = np.cos(bis), np.sin(bis)
-        u = np.array([c0 * ca - c1 * sa, c0 * sa + c1 * ca])
-        radii.append(r)
-        n_central.append(n_c)
-        centres.append(s_k + (rho_f + r) * u)
-        steps.append(step)
-        halves.append(half)
-        fronts.append(rho_f)
-        dists.append(rho_f + r)
-        widen.append(float(w_ang))
-    if not radii:
+    radii, centres, steps, halves, fronts, dists, n_central, widen = _ring_silhouettes(
+        np.asarray(xy, float), np.asarray(sensor_xy, float), np.asarray(rings),
+        np.asarray(centre_guess, float), range_sigma_m, beam_divergence_rad, beam_exit_width_m,
+        min_ring_points,
+        np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float))
+    if not len(radii):
         raise MeasureError("no ring with enough points for the extreme-points diameter")
     # a ring cut by an occluder or by the end of the stem sees a narrower silhouette, never a
     # wider one: drop rings narrower than the median by more than two azimuth steps
-    halves_a = np.array(halves)
-    full = halves_a >= median(halves_a) - 2 * median(np.array(steps)) / 2
+    full = halves >= median(halves) - 2 * median(steps) / 2
     radii, centres, steps, halves, fronts, dists, n_central, widen = (
-        [v for v, ok in zip(lst, full, strict=True) if ok]
-        for lst in (radii, centres, steps, halves, fronts, dists, n_central, widen)
-    )
+        v[full] for v in (radii, centres, steps, halves, fronts, dists, n_central, widen))
     n = len(radii)
-    radii_a = np.array(radii)
-    r = float(radii_a.mean())
+    r = float(radii.mean())
     centre = np.mean(centres, axis=0)
-    step = median(np.array(steps))
+    step = median(steps)
     half = float(np.mean(halves))
     rho_f = float(np.mean(fronts))
     d = float(np.mean(dists))
@@ -271,7 +206,7 @@ def extreme_points_diameter(
     var_bis = var_edge / 2 + w_ang**2 / 8
     dr_dhalf = rho_f * np.cos(half) / (1 - s) ** 2
     dr_drho = s / (1 - s)
-    var_rho = (np.pi / 2) * range_sigma_m**2 / sum(n_central)  # variance of a median
+    var_rho = (np.pi / 2) * range_sigma_m**2 / int(n_central.sum())  # variance of a median
     var_r = dr_dhalf**2 * var_half + dr_drho**2 * var_rho
     var_along = (1 + dr_drho) ** 2 * var_rho + dr_dhalf**2 * var_half
     var_across = d**2 * var_bis
@@ -288,6 +223,105 @@ def extreme_points_diameter(
         azimuth_step_rad=step,
         half_width_rad=half,
         front_range_m=rho_f,
-        ring_radii_m=radii_a,
+        ring_radii_m=radii,
         view_dir=u,
     )
+
+
+def _segment_median(values: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarray:
+    """(n_seg,) the median of ``values`` within each segment (``seg``: each value's segment,
+    0..n_seg-1, every segment non-empty), as edge.measure.arrays.median gives it (the middle
+    value, or the mean of the two middle ones; NaN where a value is NaN)."""
+    order = np.lexsort((values, seg))
+    ordered = values[order]
+    counts = np.bincount(seg, minlength=n_seg)
+    first = np.cumsum(counts) - counts
+    mid = counts // 2
+    med = 0.5 * (ordered[first + mid] + ordered[first + counts - 1 - mid])
+    return np.where(np.isnan(ordered[first + counts - 1]), np.nan, med)  # NaN sorts last
+
+
+def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_divergence_rad,
+                      beam_exit_width_m, min_ring_points, occ):
+    """Each usable ring's silhouette estimate (see extreme_points_diameter), all rings at once:
+    (radius, centre (2,), azimuth step, half-width, front range, centre distance, central
+    points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
+    min_ring_points points, a half-width outside (0, 1.2) rad, fewer than two central points,
+    or an occluder in front of its silhouette edge (within three azimuth steps)."""
+    order = np.argsort(rings, kind="stable")
+    r_sorted = rings[order]
+    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
+    counts = np.diff(np.concatenate([starts, [len(order)]]))
+    big = counts >= min_ring_points
+    if not big.any():
+        return tuple(np.zeros((0, 2)) if k == 1 else np.zeros(0) for k in range(8))
+    # the points of the rings with enough of them, ring by ring (ring order, then point order)
+    take = np.repeat(big, counts)
+    sel = order[take]
+    counts = counts[big]
+    n_ring = len(counts)
+    seg = np.repeat(np.arange(n_ring), counts)
+    first = np.cumsum(counts) - counts
+    # each ring's mean sensor position, and its direction to the centre guess
+    s_k = np.add.reduceat(sensor_xy[sel], first, axis=0) / counts[:, None]
+    v = xy[sel] - s_k[seg]
+    c_dir = centre_guess - s_k
+    c_dir = c_dir / np.maximum(np.sqrt(c_dir[:, 0] ** 2 + c_dir[:, 1] ** 2), 1e-9)[:, None]
+    c0, c1 = c_dir[seg, 0], c_dir[seg, 1]
+    az = np.arctan2(c0 * v[:, 1] - c1 * v[:, 0], v[:, 0] * c0 + v[:, 1] * c1)
+    # azimuths sorted within each ring: edges, and the step (median spacing)
+    by_az = np.lexsort((az, seg))
+    az_sorted = az[by_az]
+    last = first + counts - 1
+    az_lo, az_hi = az_sorted[first], az_sorted[last]
+    gaps = np.diff(az_sorted)
+    inner = np.ones(len(gaps), bool)
+    inner[last[:-1]] = False  # a difference across two rings
+    step = _segment_median(gaps[inner], seg[1:][inner], n_ring)
+    # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
+    rng_all = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2)
+    position = np.arange(len(az))
+    lo_at = np.minimum.reduceat(np.where(az == az_lo[seg], position, len(az)), first)
+    hi_at = np.minimum.reduceat(np.where(az == az_hi[seg], position, len(az)), first)
+    rng_edge = 0.5 * (rng_all[lo_at] + rng_all[hi_at])
+    w_ang = footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad) / np.maximum(
+        rng_edge, 1e-3)
+    half = 0.5 * (az_hi - az_lo + step) - 0.5 * w_ang
+    bis = 0.5 * (az_hi + az_lo)
+    s = np.sin(half)
+    # each point's range at angle a from the bisector gives the centre distance d:
+    # rho = d (cos a - sqrt(sin^2 theta - sin^2 a)); the median over the central 70 % of the
+    # silhouette is unbiased by range noise (a minimum range is not)
+    a = az - bis[seg]
+    central = np.abs(a) < 0.7 * half[seg]
+    n_c = np.bincount(seg[central], minlength=n_ring)
+    ok = (half > 0) & (half < 1.2) & (n_c >= 2)
+    central &= ok[seg]
+    ac = a[central]
+    d_i = rng_all[central] / (np.cos(ac) - np.sqrt(np.maximum(s[seg[central]] ** 2
+                                                           - np.sin(ac) ** 2, 0.0)))
+    ring_c = seg[central]
+    d_k = np.full(n_ring, np.nan)
+    used = np.flatnonzero(ok)
+    if len(used):
+        compact = np.cumsum(ok) - 1  # ring -> index among the used rings
+        d_k[used] = _segment_median(d_i, compact[ring_c], len(used))
+    rho_f = d_k * (1 - s)
+    r = rho_f * s / (1 - s)
+    if len(occ) and len(used):
+        vo = occ[None, :, :] - s_k[used, None, :]  # (rings, M, 2)
+        cu0, cu1 = c_dir[used, 0, None], c_dir[used, 1, None]
+        az_o = np.arctan2(cu0 * vo[..., 1] - cu1 * vo[..., 0],
+                          vo[..., 0] * cu0 + vo[..., 1] * cu1)
+        reach = (rho_f[used] - 3 * range_sigma_m)[:, None]
+        front = np.sqrt(vo[..., 0] ** 2 + vo[..., 1] ** 2) < reach
+        lo, hi, st = az_lo[used, None], az_hi[used, None], step[used, None]
+        near_edge = ((az_o > lo - 3 * st) & (az_o < lo + st)) | ((az_o > hi - st)
+                                                                  & (az_o < hi + 3 * st))
+        ok[used[(front & near_edge).any(axis=1)]] = False
+    ca, sa = np.cos(bis), np.sin(bis)
+    u = np.stack([c_dir[:, 0] * ca - c_dir[:, 1] * sa, c_dir[:, 0] * sa + c_dir[:, 1] * ca],
+                 axis=1)
+    centres = s_k + (rho_f + r)[:, None] * u
+    return (r[ok], centres[ok], step[ok], half[ok], rho_f[ok], (rho_f + r)[ok], n_c[ok],
+            w_ang[ok])
