@@ -50,7 +50,12 @@ def _chi2(values: np.ndarray, cov: np.ndarray) -> float:
     k = len(values)
     proj = np.eye(k) - np.outer(np.ones(k), w)
     resid = values - m
-    return float(resid @ np.linalg.pinv(proj @ cov @ proj.T) @ resid)
+    # the residuals' covariance is singular (they sum to 0 under w): its pseudo-inverse, from
+    # its eigendecomposition (symmetric; np.linalg.pinv's cut-off, a third of its time)
+    vals, vecs = np.linalg.eigh(proj @ cov @ proj.T)
+    cut = k * np.finfo(float).eps * np.abs(vals).max()
+    inv = np.divide(1.0, vals, out=np.zeros(k), where=np.abs(vals) > cut)
+    return float(resid @ ((vecs * inv) @ vecs.T) @ resid)
 
 
 def _prepare(names, values, cov):

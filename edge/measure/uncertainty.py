@@ -133,8 +133,15 @@ def excess_residual_m(residual_rms_m: float, nominal_rms_m: float, dof: float) -
 
 
 def psd(cov: np.ndarray) -> np.ndarray:
-    """The nearest positive semi-definite matrix (eigenvalues clipped at 0)."""
-    vals, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+    """The nearest positive semi-definite matrix (eigenvalues clipped at 0): the symmetric part
+    itself where it is one already (a 2 x 2 with non-negative diagonal and determinant: the
+    common case, without an eigendecomposition)."""
+    sym = 0.5 * (cov + cov.T)
+    if sym.shape == (2, 2):
+        a, b, c = sym[0, 0], sym[0, 1], sym[1, 1]
+        if a >= 0 and c >= 0 and a * c >= b * b:
+            return sym
+    vals, vecs = np.linalg.eigh(sym)
     return (vecs * np.clip(vals, 0, None)) @ vecs.T
 
 
