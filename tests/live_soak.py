@@ -1,11 +1,14 @@
 """A long live run for memory and latency over time (not a test: a measurement, run by hand).
 
 The daemon (``edge run``) as a subprocess, the simulated rig (tests/live_rig.py) playing a
-recording ``--loops`` times back to back (camera off); every ``--sample-s`` seconds the daemon's
-status.json is read. Writes ``OUT/soak.json``: the time series of RSS (MiB), CPU and latency
-percentiles, and the final status::
+recording ``--loops`` times back to back (camera off), or once with ``--camera`` (the daemon
+plays the recording's camera frames itself, ``[daemon.camera] source = "recording"``, and runs
+the camera path); every ``--sample-s`` seconds the daemon's status.json is read. Writes
+``OUT/soak.json``: the time series of RSS (MiB, the daemon's and its window worker's), CPU and
+latency percentiles, and the final status::
 
     python tests/live_soak.py /tmp/pool/fixed_s101/recording.mcap --loops 10 --out /tmp/soak
+    python tests/live_soak.py /tmp/pool/cam_600/recording.mcap --loops 1 --camera --out /tmp/soak
 """
 
 from __future__ import annotations
@@ -39,13 +42,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--sample-s", type=float, default=10.0)
     p.add_argument("--record", action="store_true", help="keep the daemon's recorder on")
+    p.add_argument("--camera", action="store_true",
+                   help="the camera path on the recording's frames (one loop only)")
     args = p.parse_args(argv)
+    if args.camera and args.loops != 1:
+        p.error("--camera plays the recording once: use --loops 1")
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     (out / "rig.toml").write_text(rig_of(args.recording).to_toml())
     messages = load_messages(args.recording)
     gnss, imu = PtyPort(), PtyPort()
     dp, pp = _free_port(), _free_port()
+    shift = shift_to(messages, time.time_ns() + 15 * NS_PER_S)
+    camera = (f'[daemon.camera]\nsource = "recording"\nrecording = "{args.recording}"\n'
+              f"recording_delay_s = {shift // NS_PER_S}\n[camera]\nenabled = true\n"
+              if args.camera else "")
     config = out / "edge.toml"
     config.write_text(f"""
 [daemon]
@@ -64,11 +75,10 @@ port = "{imu.path}"
 enabled = {"true" if args.record else "false"}
 [daemon.status]
 period_s = {args.sample_s / 2}
-""")
+{camera}""")
     log = (out / "daemon.log").open("w")
     proc = subprocess.Popen([sys.executable, "-m", "edge.cli.main", "run", "--config", str(config)],
                             stdout=log, stderr=subprocess.STDOUT)
-    shift = shift_to(messages, time.time_ns() + 15 * NS_PER_S)
     rig = LiveRig(RigTargets("127.0.0.1", dp, pp, gnss, imu), shift)
     series: list[dict] = []
     done = threading.Event()

@@ -4,6 +4,7 @@ recorded stream of detections."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -19,8 +20,10 @@ from edge.errors import InputError
 from edge.outputs.evaluate import common_plane, read_truth
 from edge.outputs.inventory import read_inventory
 from edge.perception.detection import Detection
+from edge.pipeline import window_queue
 from edge.pipeline.camera import DEFAULT_MODEL, REPO_ROOT, decode_frame
 from edge.pipeline.run import rig_of, run_replay
+from edge.pipeline.window_pool import WindowPool
 from edge.pipeline.window_queue import WindowQueue
 from edge.recording.replay import iter_raw
 from edge.sim.run import SimConfig, simulate
@@ -161,16 +164,19 @@ def test_camera_on_without_camera_images_is_an_input_error(tmp_path) -> None:
     assert main(["replay", str(rec), "--out", str(tmp_path / "cli"), "--camera", "on"]) == 2
 
 
-@pytest.mark.parametrize("in_flight", [2, 0])  # 0: the worker gets none, the main process all
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"{MODEL} not built yet")
+@pytest.mark.parametrize(("in_flight", "start"), [(2, "fork"), (2, "spawn"), (0, "auto")])
 def test_camera_windows_in_a_worker_or_taken_back_match_in_process(sim, tmp_path, monkeypatch,
-                                                                   in_flight) -> None:
-    """The window stage with its frame, detected where the stage runs, gives the same map in
-    the worker, in this process after the worker fell behind (``WindowQueue._collect`` takes
-    the newest jobs not sent yet), and in-process; the camera counters (one detection per frame)
-    too."""
+                                                                   in_flight, start) -> None:
+    """The window stage with its frame, detected where the stage runs (the ONNX detector: a
+    worker opens its own session on the model file, forked as in a replay or spawned as in the
+    daemon), gives the same map in the worker, in this process after the worker fell behind
+    (in_flight 0: ``WindowQueue._collect`` takes the newest jobs not sent yet), and in-process;
+    the camera counters (one detection per frame) too."""
     rec = sim / "recording.mcap"
     inline = run_replay(rec, tmp_path / "inline", camera=True, progress=False, measure_workers=0)
     monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)
+    monkeypatch.setattr(window_queue, "WindowPool", functools.partial(WindowPool, start=start))
     pooled = run_replay(rec, tmp_path / "pooled", camera=True, progress=False, measure_workers=1)
     a = (tmp_path / "inline" / "inventory.csv").read_bytes()
     assert a == (tmp_path / "pooled" / "inventory.csv").read_bytes() and a.count(b"\n") > 3

@@ -13,7 +13,10 @@ wrote must hold every packet it received. The latency (sensor to map update, p50
 and CPU are written to ``live_figures.json`` (path printed; also to ``$EDGE_LIVE_FIGURES``).
 
 The recording: ``$EDGE_LIVE_RECORDING`` (any edge recording with an embedded rig, e.g. one from
-``edge simulate``), else one simulated here (camera at 2 fps to keep the simulation short).
+``edge simulate``), else one simulated here (camera at 2 fps to keep the simulation short). The
+camera path (``[camera] enabled``: the ONNX detector in the daemon's window worker) runs in both
+the daemon and the replay where the recording has camera frames (``EDGE_LIVE_CAMERA_PATH=off``:
+never; the frames are then only received, counted and recorded).
 """
 
 from __future__ import annotations
@@ -30,10 +33,13 @@ from pathlib import Path
 
 import pytest
 
+from edge.errors import InputError
 from edge.outputs.compare import compare_inventories
 from edge.outputs.inventory import read_inventory, rows_from_trees
+from edge.pipeline.camera import CameraPathConfig
+from edge.pipeline.config import EdgeConfig
 from edge.pipeline.pipeline import Pipeline
-from edge.pipeline.run import rig_of
+from edge.pipeline.run import check_camera_channel, rig_of
 from edge.recording.replay import iter_raw
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -147,8 +153,11 @@ def _zenoh_file(path: Path, port: int) -> Path:
 
 
 def _config(out: Path, rig: Path, dp: int, pp: int, gnss: PtyPort, imu: PtyPort, *,
-            camera: Path | None, delay_s: int, mesh: str = "", origin=None) -> Path:
+            camera: Path | None, delay_s: int, mesh: str = "", origin=None,
+            camera_path: bool = False) -> Path:
     text = f"""
+[camera]
+enabled = {"true" if camera_path else "false"}
 [site]
 name = "live"
 {f"origin = {list(origin)}" if origin is not None else ""}
@@ -198,11 +207,23 @@ def _start(config: Path, log: Path, notify: Path | None, watchdog_usec: int = 0)
     )
 
 
-def _reference(recording: Path, seconds: float):
-    """The replay of the same data: the same messages, in log-time order, into a Pipeline;
-    returns the inventory rows and the site origin (the first fix)."""
+def _camera_path(recording: Path) -> bool:
+    """Whether the camera path runs: where the recording has camera frames, unless
+    ``EDGE_LIVE_CAMERA_PATH=off``."""
+    if os.environ.get("EDGE_LIVE_CAMERA_PATH", "on") == "off":
+        return False
+    try:
+        check_camera_channel(recording)
+    except InputError:
+        return False
+    return True
+
+
+def _reference(recording: Path, seconds: float, camera_path: bool):
+    """The replay of the same data: the same messages, in log-time order, into a Pipeline (the
+    camera path on or off); returns the inventory rows and the site origin (the first fix)."""
     rig = rig_of(recording)
-    pipeline = Pipeline(rig)
+    pipeline = Pipeline(rig, EdgeConfig(camera=CameraPathConfig(enabled=camera_path)))
     first = None
     for msg in iter_raw(recording):
         first = msg.host_ns if first is None else first
@@ -216,7 +237,8 @@ def _reference(recording: Path, seconds: float):
 def test_live_daemon_matches_the_replay(recording, tmp_path):
     rig_toml = tmp_path / "rig.toml"
     rig_toml.write_text(rig_of(recording).to_toml())
-    reference, origin = _reference(recording, SECONDS)
+    camera_path = _camera_path(recording)
+    reference, origin = _reference(recording, SECONDS, camera_path)
     messages = load_messages(recording, SECONDS)
     gnss, imu = PtyPort(), PtyPort()
     dp, pp, zp = _free_port(), _free_port(), _free_port(socket.SOCK_STREAM)
@@ -225,7 +247,8 @@ def test_live_daemon_matches_the_replay(recording, tmp_path):
     out = tmp_path / "out"
     mesh = f'[daemon.mesh]\nenabled = true\nzenoh_config = "{zenoh_file}"\n'
     config = _config(out, rig_toml, dp, pp, gnss, imu, camera=recording,
-                     delay_s=shift // NS_PER_S, mesh=mesh, origin=origin)
+                     delay_s=shift // NS_PER_S, mesh=mesh, origin=origin,
+                     camera_path=camera_path)
     manager = FakeServiceManager(tmp_path / "notify.sock")
     listener = ZenohListener(zp, "live", "unitA")
     log = tmp_path / "daemon.log"
@@ -289,6 +312,7 @@ def test_live_daemon_matches_the_replay(recording, tmp_path):
     figures = {
         "seconds": SECONDS,
         "recording": str(recording),
+        "camera_path": camera_path,
         "trees_live": len(live),
         "trees_replay": len(reference),
         "matched": diff.matched,
