@@ -114,16 +114,15 @@ def test_a_fit_without_its_inlier_mask_is_the_same_fit(max_fits: int) -> None:
         assert _same(getattr(a, f), getattr(b, f)), f
 
 
-def test_segment_medians_are_each_segments_median() -> None:
-    from edge.measure.extreme import _segment_median
-
+def test_group_medians_are_each_groups_median() -> None:
     seg = RNG.integers(0, 9, 300)
     seg[:9] = np.arange(9)  # every segment present, one of them a single value
     seg[seg == 4] = 5
     seg[0] = 4
     values = RNG.normal(0, 2, 300)
     values[np.flatnonzero(seg == 7)[2]] = np.nan
-    got = _segment_median(values, seg, 9)
+    labels, got = arrays.group_medians(seg, values)
+    assert labels.tolist() == list(range(9))
     for k in range(9):
         want = arrays.median(values[seg == k])
         assert (np.isnan(got[k]) and np.isnan(want)) or got[k] == want

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-__all__ = ["median", "norm"]
+__all__ = ["group_medians", "median", "norm"]
 
 
 def median(x: np.ndarray) -> float:
@@ -23,3 +23,14 @@ def median(x: np.ndarray) -> float:
 def norm(v: np.ndarray) -> float:
     """np.linalg.norm of a 1-D vector (the same dot product)."""
     return math.sqrt(v.dot(v))
+
+
+def group_medians(labels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the distinct labels, sorted; the median of the values of each), as ``median`` gives it
+    per label (NaN where a value of the label is NaN), vectorised: one sort for all labels."""
+    order = np.lexsort((values, labels))
+    lab, val = labels[order], values[order]
+    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
+    counts = np.diff(np.concatenate([starts, [len(lab)]]))
+    med = 0.5 * (val[starts + (counts - 1) // 2] + val[starts + counts // 2])
+    return lab[starts], np.where(np.isnan(val[starts + counts - 1]), np.nan, med)  # NaN last

@@ -32,17 +32,6 @@ class Candidate:
     cov_fit: np.ndarray  # m^2
 
 
-def group_medians(labels: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(unique labels, median of values per label), vectorised (np.median per group)."""
-    order = np.lexsort((values, labels))
-    lab, val = labels[order], values[order]
-    starts = np.flatnonzero(np.concatenate([[True], lab[1:] != lab[:-1]]))
-    counts = np.diff(np.concatenate([starts, [len(lab)]]))
-    lo = starts + (counts - 1) // 2
-    hi = starts + counts // 2
-    return lab[starts], 0.5 * (val[lo] + val[hi])
-
-
 def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candidate:
     dbh = 200.0 * fit.radius
     var_lidar = 4e4 * fit.cov_nominal[2, 2]

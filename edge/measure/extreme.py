@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edge.measure.arrays import median
+from edge.measure.arrays import group_medians, median
 from edge.measure.errors import MeasureError
 
 __all__ = [
@@ -90,10 +90,7 @@ def edge_geometry(
         return lat_out, w_out, step_out, side_out
     v = xy - sxy
     rng = np.hypot(v[:, 0], v[:, 1])
-    order = np.argsort(rings, kind="stable")
-    r_sorted = rings[order]
-    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
-    counts = np.diff(np.concatenate([starts, [len(xy)]]))
+    order, starts, counts = _ring_runs(rings)
     # each ring's mean direction as the reference azimuth (a ring covers well under 180 deg)
     ref = np.add.reduceat(v[order] / np.maximum(rng[order], 1e-9)[:, None], starts, axis=0)
     ref = np.repeat(ref / np.maximum(np.linalg.norm(ref, axis=1), 1e-12)[:, None], counts,
@@ -228,17 +225,13 @@ def extreme_points_diameter(
     )
 
 
-def _segment_median(values: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarray:
-    """(n_seg,) the median of ``values`` within each segment (``seg``: each value's segment,
-    0..n_seg-1, every segment non-empty), as edge.measure.arrays.median gives it (the middle
-    value, or the mean of the two middle ones; NaN where a value is NaN)."""
-    order = np.lexsort((values, seg))
-    ordered = values[order]
-    counts = np.bincount(seg, minlength=n_seg)
-    first = np.cumsum(counts) - counts
-    mid = counts // 2
-    med = 0.5 * (ordered[first + mid] + ordered[first + counts - 1 - mid])
-    return np.where(np.isnan(ordered[first + counts - 1]), np.nan, med)  # NaN sorts last
+def _ring_runs(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points in ring order (stable: point order within a ring), and each ring's first
+    position in that order and point count."""
+    order = np.argsort(rings, kind="stable")
+    r_sorted = rings[order]
+    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
+    return order, starts, np.diff(np.concatenate([starts, [len(order)]]))
 
 
 def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_divergence_rad,
@@ -248,10 +241,7 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
     min_ring_points points, a half-width outside (0, 1.2) rad, fewer than two central points,
     or an occluder in front of its silhouette edge (within three azimuth steps)."""
-    order = np.argsort(rings, kind="stable")
-    r_sorted = rings[order]
-    starts = np.flatnonzero(np.concatenate([[True], r_sorted[1:] != r_sorted[:-1]]))
-    counts = np.diff(np.concatenate([starts, [len(order)]]))
+    order, _, counts = _ring_runs(rings)
     big = counts >= min_ring_points
     if not big.any():
         return tuple(np.zeros((0, 2)) if k == 1 else np.zeros(0) for k in range(8))
@@ -277,7 +267,7 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     gaps = np.diff(az_sorted)
     inner = np.ones(len(gaps), bool)
     inner[last[:-1]] = False  # a difference across two rings
-    step = _segment_median(gaps[inner], seg[1:][inner], n_ring)
+    step = group_medians(seg[1:][inner], gaps[inner])[1]  # every ring has gaps
     # the footprint's half-angle at the edges: each edge is widened by U-like [0, w_ang]
     rng_all = np.sqrt(v[:, 0] ** 2 + v[:, 1] ** 2)
     position = np.arange(len(az))
@@ -305,7 +295,7 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     used = np.flatnonzero(ok)
     if len(used):
         compact = np.cumsum(ok) - 1  # ring -> index among the used rings
-        d_k[used] = _segment_median(d_i, compact[ring_c], len(used))
+        d_k[used] = group_medians(compact[ring_c], d_i)[1]  # each used ring: >= 2 points
     rho_f = d_k * (1 - s)
     r = rho_f * s / (1 - s)
     if len(occ) and len(used):

@@ -13,11 +13,10 @@ import logging
 import numpy as np
 
 from edge.measure import uncertainty as unc
-from edge.measure.arrays import median
+from edge.measure.arrays import group_medians, median
 from edge.measure.candidates import (
     circle_candidate,
     extreme_candidate,
-    group_medians,
 )
 from edge.measure.circle import (
     CircleFit,
