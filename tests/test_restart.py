@@ -26,8 +26,10 @@ from edge.fusion.store import TreeStore
 from edge.outputs.compare import compare_inventories, match_by_position
 from edge.outputs.inventory import read_inventory
 from edge.outputs.scene import ELLIPSE_95_D2, TOPIC_SITE_ORIGIN, TOPIC_TREES, TOPIC_TREES_GEO
-from edge.pipeline.checkpoint import CHECKPOINT_FILE, Checkpoint, Cursor
-from edge.pipeline.run import run_replay
+from edge.pipeline.checkpoint import CHECKPOINT_FILE, Checkpoint, CheckpointSink, Cursor
+from edge.pipeline.pipeline import Pipeline
+from edge.pipeline.run import rig_of, run_replay
+from edge.recording.replay import iter_raw
 from edge.sim.run import SimConfig, simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -121,6 +123,32 @@ def test_kill9_and_restart_give_the_same_map_without_duplicates(recording, refer
     assert len({r.tree_id for r in got}) == len(got)
     with TreeStore(db) as store:
         assert Cursor.parse(store.cursor).complete
+
+
+def test_a_replay_holds_no_observations_and_hands_each_on_once(recording, tmp_path):
+    """What keeps a long replay's memory flat: the checkpoint sink takes the observations from
+    the pipeline as they are fused (the pipeline never holds one after a push) and hands each
+    on once, in fusion order, as a pipeline that keeps them all has them; the store's log
+    gets every one of them too."""
+    rig = rig_of(recording)
+    keeping = Pipeline(rig)
+    for msg in iter_raw(recording):
+        keeping.push(msg)
+    keeping.finish()
+    pipeline = Pipeline(rig)
+    handed: list = []
+    held = 0
+    with Checkpoint.open(tmp_path / CHECKPOINT_FILE, "key") as checkpoint:
+        sink = CheckpointSink(pipeline, checkpoint, on_observations=handed.extend)
+        for msg in iter_raw(recording):
+            sink.push(msg)
+            held = max(held, len(pipeline.observations))
+        sink.finish()
+        logged = checkpoint.store.log()
+    assert held == 0 and not pipeline.observations
+    assert len(keeping.observations) > 50
+    assert repr(handed) == repr(keeping.observations)
+    assert len(logged) == len(handed) and checkpoint.saves > 10
 
 
 def test_a_completed_run_is_replayed_afresh_and_deterministically(recording, reference, tmp_path):

@@ -10,9 +10,15 @@ import numpy as np
 import pytest
 
 from drivers.messages import NmeaSentence, XbusMessage
+from drivers.xsens import MtData2
 from edge.pipeline.pipeline import Pipeline
 from edge.pipeline.run import rig_of
-from edge.pose.time_offset import TimeAlignmentConfig, alignment_report, estimate_offset
+from edge.pose.time_offset import (
+    GyroLog,
+    TimeAlignmentConfig,
+    alignment_report,
+    estimate_offset,
+)
 from edge.recording.replay import iter_raw
 from edge.sim.run import SimConfig, simulate
 
@@ -124,3 +130,25 @@ def test_without_a_gnss_heading_there_is_no_estimate(drive):
     check = alignment_report(pipeline.track, pipeline.gyro, 0.0)
     assert not check["observable"] and check["offset_s"] is None and not check["warning"]
     assert "heading" in check["note"]
+
+
+def test_the_gyro_log_integrates_the_up_axis_rate_in_time_order_across_its_chunks(monkeypatch):
+    """The log keeps (time, up-axis rate) chunks: a vehicle turning at a steady 0.2 rad/s about
+    the site up axis, its IMU mounted rolled 90 deg (the rate of turn in the sensor's y), its
+    records added out of order and across several chunks, integrates to 0.2 rad/s x elapsed
+    time; records without a quaternion are counted, not kept."""
+    monkeypatch.setattr(GyroLog, "CHUNK", 7)
+    s = np.sqrt(0.5)
+    roll90 = (s, s, 0.0, 0.0)  # w, x, y, z: sensor y -> ENU up
+    t = T0 + np.arange(50) * (NS // 100)
+    order = np.random.default_rng(4).permutation(50)
+    log = GyroLog()
+    for k in order:
+        log.add(int(t[k]), MtData2(rate_of_turn=(0.0, 0.2, 0.0), quaternion=roll90))
+    log.add(int(T0), MtData2(rate_of_turn=(0.0, 0.2, 0.0)))
+    times, yaw = log.yaw()
+    assert len(log) == 50 and log.skipped == 1
+    assert np.array_equal(times, t)
+    np.testing.assert_allclose(yaw, 0.2 * (t - T0) / NS, atol=1e-12)
+    log.add(int(t[-1] + NS // 100), MtData2(rate_of_turn=(0.0, 0.2, 0.0), quaternion=roll90))
+    assert len(log.yaw()[0]) == 51

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from drivers.messages import RawMessage
-from edge import __version__
+from edge import __version__, heap
 from edge.daemon.queues import KindQueue, QueueClosed
 from edge.fusion.store import TreeStore
 from edge.outputs.geojson import write_geojson
@@ -106,8 +106,10 @@ class PipelineWorker:
         self.pose_keep_ns = int(pose_keep_s * 1e9)
         self._completed_by: deque[int] = deque()  # host_ns, per window assembled, not fused
         self.pose_trimmed = 0
+        self._heap = heap.HeapTrimmer()  # freed buffers back to the system (edge.heap)
         # a live run writes no time-alignment report (report.json's time_alignment is the
-        # replay's), so the daemon keeps no gyro history: it would grow by ~2 MiB a minute
+        # replay's), so the daemon keeps no gyro history: it would grow without end (16 bytes
+        # an IMU record)
         pipeline.gyro = _NoGyroLog()  # type: ignore[assignment]
 
     def start(self) -> None:
@@ -181,6 +183,7 @@ class PipelineWorker:
                     self._fold(p.poll, None)
                 if now >= next_snapshot:
                     self._trim_pose()
+                    self._heap.maybe()
                     self.snapshot = self._snapshot()
                     next_snapshot = now + 1.0
                 if now >= next_outputs:
@@ -221,7 +224,6 @@ class PipelineWorker:
         it fused into the map: report sums, latency, the summary to the mesh. False if it
         failed (counted and logged; the daemon goes on)."""
         p = self.pipeline
-        before = len(p.observations)
         windows = p.windows
         assembled = p.lidar.counters["windows"]
         try:
@@ -240,10 +242,9 @@ class PipelineWorker:
         trigger_ns = None
         for _ in range(min(p.windows - windows, len(self._completed_by))):
             trigger_ns = self._completed_by.popleft()
-        if len(p.observations) > before:
-            self.report.add_observations(p.observations)
-            self.observations += len(p.observations)
-            p.observations.clear()
+        if found := p.take_observations():
+            self.report.add_observations(found)
+            self.observations += len(found)
             done = time.time_ns()
             if trigger_ns is not None:
                 self.latency_trigger_ms.append((done - trigger_ns) / 1e6)
@@ -334,8 +335,7 @@ class PipelineWorker:
             write_inventory(self.out_dir / "consensus.csv", self.mesh.consensus_rows())
         if final:
             builder = self.report
-            builder.add_observations(p.observations)  # any left by finish()
-            p.observations.clear()
+            builder.add_observations(p.take_observations())  # any left by finish()
             builder.rejections = Counter(p.rejections)
             for stage, seconds in sorted(p.timings.items()):
                 builder.add_timing(stage, seconds)

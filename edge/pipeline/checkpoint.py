@@ -138,7 +138,7 @@ class Checkpoint:
         self.key = key
         self.resumed = resumed
         self.saves = 0
-        self._logged = 0  # observations of the pipeline already in the store's log
+        self._unlogged: list[StemObservation] = []  # observations for the next save's log
         self._merged = resumed is None
 
     @classmethod
@@ -181,14 +181,17 @@ class Checkpoint:
         pipeline.resume(self.store.load(pipeline.config.fusion), self.resumed.windows)
         return self.resumed.windows
 
+    def log(self, observations: list[StemObservation]) -> None:
+        """Observations fused since the last save, for the next save's log."""
+        self._unlogged += observations
+
     def save(self, pipeline: Pipeline, *, complete: bool = False) -> Cursor:
         """Commit the map with its cursor, the pipeline's counters and rejections and the
-        observations made since the last save, as one transaction (call at a window boundary,
+        observations logged since the last save, as one transaction (call at a window boundary,
         right after a ``push``)."""
         if not self._merged:
             raise RuntimeError("a resumed pipeline is saved only after it passed the restore point")
         cursor = Cursor(self.key, pipeline.windows, pipeline.window_t_ns, complete)
-        new = pipeline.observations[self._logged :]
         state = {
             "counters": json.dumps(dict(sorted(pipeline.counters.items()))),
             "rejections": json.dumps(dict(sorted(pipeline.rejections.items()))),
@@ -197,28 +200,28 @@ class Checkpoint:
             pipeline.tree_map,
             cursor=cursor.token(),
             state=state,
-            log=[observation_json(o) for o in new],
+            log=[observation_json(o) for o in self._unlogged],
         )
-        self._logged += len(new)
+        self._unlogged = []
         self.saves += 1
         return cursor
 
-    def catch_up(self, pipeline: Pipeline) -> bool:
+    def catch_up(self, pipeline: Pipeline) -> list[StemObservation] | None:
         """Once a resumed pipeline has passed over the restored windows (call after each
-        ``push``): give it the counters, rejections and observations an uninterrupted run has at
-        this point, so its report is whole. True once done (also for a fresh run)."""
-        if self._merged or pipeline.windows < pipeline.resume_windows:
-            return self._merged
+        ``push``): give it the counters and rejections an uninterrupted run has at this point,
+        and return the observations the store logged before the restart (once; [] afterwards
+        and for a fresh run), so the run's report is whole. None while it still passes over."""
+        if self._merged:
+            return []
+        if pipeline.windows < pipeline.resume_windows:
+            return None
         state = self.store.state()
         pipeline.counters.clear()
         pipeline.counters.update(json.loads(state.get("counters", "{}")))
         pipeline.rejections.clear()
         pipeline.rejections.update(json.loads(state.get("rejections", "{}")))
-        restored = [observation_from_json(t) for t in self.store.log()]
-        pipeline.observations[:0] = restored
-        self._logged = len(restored)
         self._merged = True
-        return True
+        return [observation_from_json(t) for t in self.store.log()]
 
     def describe(self) -> dict[str, object]:
         """For report.json: whether this run resumed, and from where."""
@@ -252,18 +255,24 @@ class CheckpointSink:
     ``on_tick`` is called likewise with the pipeline when its own interval has passed. The time
     spent goes into ``pipeline.timings`` under "checkpoint" and each hook's name.
     :meth:`finish` flushes the pipeline, then saves the final (complete) state and calls every
-    hook once more."""
+    hook once more.
+
+    The observations the pipeline fuses are taken from it as they come (so a long run holds
+    none): into the checkpoint's log and to ``on_observations`` (e.g. report.json's sums), those
+    a resumed run restored from the store first."""
 
     def __init__(
         self,
         pipeline: Pipeline,
         checkpoint: Checkpoint | None,
         *,
+        on_observations: Callable[[list[StemObservation]], None],
         interval_s: float = 1.0,
         on_tick: tuple[tuple[str, float, Callable[[Pipeline], None]], ...] = (),
     ) -> None:
         self.pipeline = pipeline
         self.checkpoint = checkpoint
+        self.on_observations = on_observations
         self._windows = pipeline.windows
         hooks: list[tuple[str, int, Callable[[Pipeline], None]]] = []
         if checkpoint is not None:
@@ -283,7 +292,7 @@ class CheckpointSink:
         if p.windows == self._windows or p.window_t_ns is None:
             return
         self._windows = p.windows
-        if self.checkpoint is not None and not self.checkpoint.catch_up(p):
+        if not self._take_observations():
             return  # still passing over windows the restored map holds
         if p.windows <= p.resume_windows:
             return
@@ -296,9 +305,22 @@ class CheckpointSink:
                 self._call(name, hook)
                 self._next[k] = t + every
 
+    def _take_observations(self) -> bool:
+        """Hand the fused observations on (see the class doc); False while a resumed run still
+        passes over the restored windows (it fuses none then)."""
+        found = self.pipeline.take_observations()
+        if self.checkpoint is not None:
+            restored = self.checkpoint.catch_up(self.pipeline)
+            if restored is None:
+                return False
+            self.on_observations(restored)
+            self.checkpoint.log(found)
+        self.on_observations(found)
+        return True
+
     def finish(self) -> None:
         self.pipeline.finish()
-        if self.checkpoint is not None and self.checkpoint.catch_up(self.pipeline):
+        if self._take_observations() and self.checkpoint is not None:
             self._call("checkpoint", lambda p: self.checkpoint.save(p, complete=True))
         elif self.checkpoint is not None:
             log.warning("the replay ended before the restored windows: the checkpoint is kept")

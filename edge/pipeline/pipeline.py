@@ -164,6 +164,12 @@ class Pipeline:
         if self.camera is not None:
             self.camera.finish()
 
+    def take_observations(self) -> list[StemObservation]:
+        """The observations fused since the last take (all of them until one), in fusion
+        order; the pipeline keeps none of them afterwards."""
+        taken, self.observations = self.observations, []
+        return taken
+
     def counter_report(self) -> dict[str, object]:
         """Every stage's counters, sorted by name: report.json's ``pipeline`` section (the same in
         a replay and in the live daemon)."""

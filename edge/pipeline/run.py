@@ -10,7 +10,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from edge import __version__
+from edge import __version__, heap
 from edge.errors import InputError
 from edge.outputs.geojson import write_geojson
 from edge.outputs.inventory import InventoryRow, rows_from_trees, write_inventory, write_text_atomic
@@ -33,6 +33,8 @@ from edge.recording.schemas import COMPRESSED_IMAGE
 from edge.rig import Rig, parse_rig
 
 log = logging.getLogger(__name__)
+
+HEAP_TRIM_INTERVAL_S = 10.0  # data time between two returns of freed heap pages (edge.heap)
 
 
 @dataclass(frozen=True)
@@ -131,11 +133,14 @@ def run_replay(
         SceneFile(out / "trees.mcap") as scene,
     ):
         checkpoint.restore(pipeline)
+        builder = ReportBuilder()  # report.json's sums, fed as the observations are fused
         sink = CheckpointSink(
             pipeline,
             checkpoint,
+            on_observations=builder.add_observations,
             interval_s=checkpoint_interval_s,
-            on_tick=(("scene", SCENE_INTERVAL_S, scene_tick(scene)),),
+            on_tick=(("scene", SCENE_INTERVAL_S, scene_tick(scene)),
+                     ("heap_trim", HEAP_TRIM_INTERVAL_S, lambda _: heap.trim())),
         )
         start = time.perf_counter()
         fed = mesh.wrap(sink, pipeline) if mesh is not None else sink
@@ -154,7 +159,7 @@ def run_replay(
     write_inventory(out / "inventory.csv", rows)
     origin = pipeline.site.origin if pipeline.site else (0.0, 0.0, 0.0)
     write_geojson(out / "inventory.geojson", rows, origin)
-    report = _report(pipeline, stats, recording, wall_s)
+    report = _report(builder, pipeline, stats, recording, wall_s)
     report["checkpoint"] = resumed
     offset = rig.gnss.time_offset_s if rig.gnss is not None else 0.0
     report["time_alignment"] = alignment_report(pipeline.track, pipeline.gyro, offset)
@@ -164,9 +169,8 @@ def run_replay(
     return ReplayOutcome(rows, report, out)
 
 
-def _report(pipeline: Pipeline, stats, recording: Path, wall_s: float) -> dict[str, Any]:
-    builder = ReportBuilder()
-    builder.add_observations(pipeline.observations)
+def _report(builder: ReportBuilder, pipeline: Pipeline, stats, recording: Path, wall_s: float
+            ) -> dict[str, Any]:
     builder.rejections.update(pipeline.rejections)
     for stage, seconds in sorted(pipeline.timings.items()):
         builder.add_timing(stage, seconds)

@@ -41,6 +41,7 @@ from concurrent.futures import Future
 from pathlib import Path
 from typing import BinaryIO, Literal
 
+from edge import heap
 from edge.errors import EdgeError
 from edge.pipeline.window_stage import WindowJob, WindowResult, WindowSettings, run_window
 
@@ -252,6 +253,7 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> int:
     settings = _read(inp)
     if not isinstance(settings, WindowSettings):
         return 2
+    trimmer = heap.HeapTrimmer()  # the frames' and windows' buffers back to the system
     while (job := _read(inp)) is not None:
         try:
             reply: tuple[str, object] = ("ok", run_window(job, settings))  # type: ignore[arg-type]
@@ -265,6 +267,7 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> int:
             _write(out, data)
         except BrokenPipeError:
             return 0
+        trimmer.maybe()
     return 0
 
 

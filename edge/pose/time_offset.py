@@ -198,12 +198,19 @@ def estimate_offset(
 class GyroLog:
     """Decoded Xsens MTData2 records in (``add``: the ones the pose track's intake decoded);
     the yaw rate about the site up axis out: the rate of turn (sensor frame, rad/s) rotated by
-    the record's orientation quaternion (sensor to ENU). Records without both are counted."""
+    the record's orientation quaternion (sensor to ENU). Records without both are counted.
+
+    Kept compact for long replays: every ``CHUNK`` records are reduced to their time and up-axis
+    rate (16 bytes a record: about 6 MB an hour at 100 Hz)."""
+
+    CHUNK = 4096
 
     def __init__(self) -> None:
         self._t: list[int] = []
         self._w: list[tuple[float, float, float]] = []
         self._q: list[tuple[float, float, float, float]] = []
+        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []  # (t int64 ns, wz rad/s)
+        self._reduced = 0
         self.skipped = 0
 
     def add(self, sensor_ns: int, data: xsens.MtData2) -> None:
@@ -213,20 +220,34 @@ class GyroLog:
         self._t.append(sensor_ns)
         self._w.append(data.rate_of_turn)
         self._q.append(data.quaternion)
+        if len(self._t) >= self.CHUNK:
+            self._reduce()
+
+    def _reduce(self) -> None:
+        """The records held as tuples into one chunk of (time, up-axis rate)."""
+        if not self._t:
+            return
+        q = np.asarray(self._q, np.float64)
+        wz = Rotation.from_quat(q[:, [1, 2, 3, 0]]).apply(np.asarray(self._w, np.float64))[:, 2]
+        self._chunks.append((np.asarray(self._t, np.int64), wz))
+        self._reduced += len(self._t)
+        self._t, self._w, self._q = [], [], []
 
     def __len__(self) -> int:
-        return len(self._t)
+        return self._reduced + len(self._t)
 
     def yaw(self) -> tuple[np.ndarray, np.ndarray]:
         """Times (int64 ns, sorted) and the integrated yaw rate (rad, trapezoid, from 0)."""
-        t = np.asarray(self._t, np.int64)
+        self._reduce()
+        if not self._chunks:
+            return np.zeros(0, np.int64), np.zeros(0)
+        t = np.concatenate([c[0] for c in self._chunks])
+        wz = np.concatenate([c[1] for c in self._chunks])
+        self._chunks = [(t, wz)]
         if len(t) < 2:
             return t, np.zeros(len(t))
         order = np.argsort(t, kind="stable")
-        t = t[order]
-        q = np.asarray(self._q, np.float64)[order]
-        w = np.asarray(self._w, np.float64)[order]
-        wz = Rotation.from_quat(q[:, [1, 2, 3, 0]]).apply(w)[:, 2]
+        t, wz = t[order], wz[order]
         dt = np.diff(t).astype(np.float64) / _NS
         return t, np.concatenate([[0.0], np.cumsum(0.5 * (wz[1:] + wz[:-1]) * dt)])
 
