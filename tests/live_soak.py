@@ -4,8 +4,9 @@ The daemon (``edge run``) as a subprocess, the simulated rig (tests/live_rig.py)
 recording ``--loops`` times back to back (camera off), or once with ``--camera`` (the daemon
 plays the recording's camera frames itself, ``[daemon.camera] source = "recording"``, and runs
 the camera path); every ``--sample-s`` seconds the daemon's status.json is read. Writes
-``OUT/soak.json``: the time series of RSS (MiB, the daemon's and its window worker's), CPU and
-latency percentiles, and the final status::
+``OUT/soak.json``: the time series of RSS (MiB, the daemon's and its window worker's), PSS
+(the two together, shared pages counted once), CPU and latency percentiles, and the final
+status::
 
     python tests/live_soak.py /tmp/pool/fixed_s101/recording.mcap --loops 10 --out /tmp/soak
     python tests/live_soak.py /tmp/pool/cam_600/recording.mcap --loops 1 --camera --out /tmp/soak
@@ -93,6 +94,7 @@ period_s = {args.sample_s / 2}
             lat = s["pipeline"].get("latency_ms", {}).get("sensor_to_map", {})
             series.append({"t_s": round(time.monotonic() - t0, 1), "rss_mib": s["rss_kib"] / 1024,
                            "children_rss_mib": s.get("children_rss_kib", 0) / 1024,
+                           "pss_mib": s.get("pss_kib", 0) / 1024,
                            "peak_rss_mib": s["peak_rss_kib"] / 1024, "cpu_pct": s["cpu_percent"],
                            "tracks": s["pipeline"].get("tracks"), "p50_ms": lat.get("p50"),
                            "p99_ms": lat.get("p99"), "queue": s["queue_depth"]["pipeline"]})
@@ -112,8 +114,10 @@ period_s = {args.sample_s / 2}
               "final": final}
     (out / "soak.json").write_text(json.dumps(result, indent=2))
     rss = [s["rss_mib"] for s in series]
+    pss = [s["pss_mib"] for s in series]
     print(json.dumps({"rc": rc, "rss_mib_first_last_max": [rss[0], rss[-1], max(rss)] if rss
                       else None, "peak_rss_mib": final.get("peak_rss_kib", 0) / 1024,
+                      "pss_mib_first_last_max": [pss[0], pss[-1], max(pss)] if pss else None,
                       "latency": final["pipeline"]["latency_ms"]}, indent=2))
     return rc
 

@@ -510,7 +510,8 @@ def test_live_pose_history_is_trimmed_so_memory_stays_flat(tmp_path):
 
 def test_memory_counts_the_child_processes():
     """The status's memory includes the measurement worker's: a child process holding 64 MiB
-    shows in ``children_rss_kib``."""
+    shows in ``children_rss_kib`` and in ``pss_kib``, where the interpreter's pages that both
+    processes map count once (less than the two RSS summed)."""
     import subprocess
 
     from edge.daemon.procstats import child_pids, memory_kib
@@ -524,6 +525,7 @@ def test_memory_counts_the_child_processes():
         mem = memory_kib()
         assert mem["children_rss_kib"] >= 64 << 10
         assert mem["rss_kib"] > 0 and mem["peak_rss_kib"] >= mem["rss_kib"]
+        assert 64 << 10 <= mem["pss_kib"] < mem["rss_kib"] + mem["children_rss_kib"]
     finally:
         child.stdin.close()
         child.wait(10)

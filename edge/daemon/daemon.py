@@ -89,6 +89,7 @@ class Daemon:
         self.stop_event = threading.Event()
         self.notifier = Notifier()
         self.cpu = CpuMeter()
+        self.peak_pss_kib = 0  # the largest pss_kib of the status samples so far
         self.start_mono = time.monotonic()
         self._last_rates: tuple[float, Counter[str]] = (self.start_mono, Counter())
         self.sources: list[Any] = []
@@ -298,7 +299,7 @@ class Daemon:
             "queue_depth": {"pipeline": len(self.queue), "pipeline_peak": self.queue.peak_depth},
             "cpu_percent": round(self.cpu.percent(), 1),
             "cpu_total_s": round(self.cpu.total_s(), 2),
-            **memory_kib(),
+            **self._memory(),
             "pipeline": dict(self.worker.snapshot),
             "sources": sources,
             "thread_cpu_s": thread_cpu_s(),
@@ -307,6 +308,15 @@ class Daemon:
             out["recording"] = self.recorder.stats()
             out["queue_depth"]["recorder"] = out["recording"]["queue_depth"]
         return out
+
+    def _memory(self) -> dict[str, int]:
+        """memory_kib() (edge.daemon.procstats), with ``peak_pss_kib``: the largest PSS of this
+        process and its worker together over the status samples."""
+        mem = memory_kib()
+        if "pss_kib" in mem:
+            self.peak_pss_kib = max(self.peak_pss_kib, mem["pss_kib"])
+            mem["peak_pss_kib"] = self.peak_pss_kib
+        return mem
 
     def _status(self, state: str) -> dict[str, Any]:
         s = self.status(state)
@@ -331,6 +341,7 @@ class Daemon:
             "cpu_pct": s["cpu_percent"],
             "rss_mib": round(s.get("rss_kib", 0) / 1024, 1),
             "children_rss_mib": round(s.get("children_rss_kib", 0) / 1024, 1),
+            "pss_mib": round(s.get("pss_kib", 0) / 1024, 1),
             "recording": rec.get("file") or ("off" if self.recorder is None else "stopped"),
         }))
         self.status_pub.publish(s)

@@ -1,4 +1,5 @@
-"""This process's CPU use and memory, from ``os.times`` and ``/proc/self/status`` (Linux)."""
+"""This process's CPU use and memory, from ``os.times``, ``/proc/PID/status`` and
+``/proc/PID/smaps_rollup`` (Linux)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,16 @@ def _status_kib(pid: str) -> dict[str, int]:
     return out
 
 
+def _pss_kib(pid: str) -> int:
+    """The process's proportional set size: its RSS with each page shared with N processes
+    counted 1/N."""
+    with open(f"/proc/{pid}/smaps_rollup") as f:
+        for line in f:
+            if line.startswith("Pss:"):
+                return int(line.split()[1])
+    raise ValueError(f"/proc/{pid}/smaps_rollup has no Pss line")
+
+
 def child_pids() -> list[int]:
     """This process's children (e.g. the measurement worker), from /proc; empty off Linux."""
     pids: set[int] = set()
@@ -30,20 +41,30 @@ def child_pids() -> list[int]:
 
 
 def memory_kib() -> dict[str, int]:
-    """``rss_kib`` (VmRSS) and ``peak_rss_kib`` (VmHWM) of this process, and
-    ``children_rss_kib``, the RSS of its child processes now (the measurement worker);
-    empty off Linux."""
+    """``rss_kib`` (VmRSS) and ``peak_rss_kib`` (VmHWM) of this process, ``children_rss_kib``,
+    the RSS of its child processes now (the window worker), and ``pss_kib``, the PSS of this
+    process and its children together: the memory they use with each page they share (the
+    libraries both load) counted once, as the service's memory cgroup counts it. Empty off
+    Linux; no ``pss_kib`` where smaps_rollup is missing (kernels before 4.14)."""
     try:
         out = _status_kib("self")
     except (OSError, ValueError, IndexError):
         return {}
-    total = 0
+    try:
+        pss: int | None = _pss_kib("self")
+    except (OSError, ValueError, IndexError):
+        pss = None
+    rss = 0
     for pid in child_pids():
         try:
-            total += _status_kib(str(pid)).get("rss_kib", 0)
+            rss += _status_kib(str(pid)).get("rss_kib", 0)
+            if pss is not None:
+                pss += _pss_kib(str(pid))
         except (OSError, ValueError, IndexError):
             continue  # ended meanwhile
-    out["children_rss_kib"] = total
+    out["children_rss_kib"] = rss
+    if pss is not None:
+        out["pss_kib"] = pss
     return out
 
 

@@ -19,7 +19,6 @@ from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from drivers.messages import CameraCalibration, CameraFrame
@@ -31,8 +30,7 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MODEL = "models/stem_detector_int8.onnx"
-_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
-            8: cv2.IMREAD_REDUCED_COLOR_8}
+_SCALES = (1, 2, 4, 8)  # JPEG reductions OpenCV decodes straight from the DCT
 
 
 @dataclass(frozen=True)
@@ -64,7 +62,7 @@ class CameraPathConfig:
     association: AssociationConfig = field(default_factory=AssociationConfig)
 
     def __post_init__(self) -> None:
-        if self.decode_scale not in (0, *_REDUCED):
+        if self.decode_scale not in (0, *_SCALES):
             raise ConfigError(
                 f"camera.decode_scale = {self.decode_scale}: must be 0 (auto), 1, 2, 4 or 8"
             )
@@ -114,10 +112,14 @@ class FrameDetections:
 
 def decode_frame(frame: CameraFrame, scale: int) -> np.ndarray | None:
     """The frame's image as BGR uint8, JPEG at 1/scale of its size; None when undecodable."""
+    import cv2  # not at the top: a process without the camera path is spared its 15 MiB
+
     buf = np.frombuffer(frame.data, np.uint8)
     if buf.size == 0:
         return None
-    flag = _REDUCED[scale] if frame.format == "jpeg" else cv2.IMREAD_COLOR
+    flag = cv2.IMREAD_COLOR
+    if frame.format == "jpeg" and scale > 1:
+        flag = getattr(cv2, f"IMREAD_REDUCED_COLOR_{scale}")
     try:
         image = cv2.imdecode(buf, flag)
     except cv2.error:
@@ -136,6 +138,9 @@ class FrameDetector:
     config: CameraPathConfig
     detector: Detector
     image_size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        import cv2  # noqa: F401  (loaded with the camera path, before a worker is forked)
 
     def detect(self, frame: CameraFrame, counters: Counter[str], seconds: Counter[str]
                ) -> FrameDetections | None:
@@ -172,7 +177,7 @@ class FrameDetector:
         if size is None or input_hw is None:
             return 1
         r = min(input_hw[0] / size[1], input_hw[1] / size[0])  # the detector's letterbox scale
-        return max((s for s in _REDUCED if s * r <= 1.0), default=1)
+        return max((s for s in _SCALES if s * r <= 1.0), default=1)
 
 
 class CameraIntake:
