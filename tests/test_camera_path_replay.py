@@ -8,6 +8,9 @@ import functools
 import hashlib
 import json
 import os
+import subprocess
+import sys
+import textwrap
 from dataclasses import replace
 from pathlib import Path
 
@@ -147,6 +150,35 @@ def test_replay_camera_on_runs_the_onnx_detector_deterministically(sim, tmp_path
     assert "camera_detect" in report["timings_s"]
     rows = read_inventory(a / "inventory.csv")
     assert any("camera" in r.based_on for r in rows)
+
+
+def test_without_opencv_lidar_only_replays_run_and_the_camera_path_says_what_is_missing(
+        sim, tmp_path) -> None:
+    """OpenCV is an extra (sim, oak), not a core dependency: on an install without it a
+    LiDAR-only replay runs, and ``--camera on`` is a ConfigError naming what to install."""
+    code = textwrap.dedent("""
+        import sys
+        sys.modules["cv2"] = None  # as on an install without OpenCV: import cv2 fails
+        from edge.errors import ConfigError
+        from edge.pipeline.run import run_replay
+        rec, out = sys.argv[1], sys.argv[2]
+        done = run_replay(rec, out + "/off", camera=False, progress=False)
+        print(len(done.rows))
+        try:
+            run_replay(rec, out + "/on", camera=True, progress=False)
+        except ConfigError as exc:
+            print(exc)
+    """)
+    run = subprocess.run([sys.executable, "-c", code, str(sim / "recording.mcap"), str(tmp_path)],
+                         capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    rows, error = run.stdout.splitlines()[-2:]
+    assert int(rows) > 0
+    assert "OpenCV, which is not installed" in error and "--camera off" in error
+    with_opencv = tmp_path / "with_opencv"
+    run_replay(sim / "recording.mcap", with_opencv, camera=False, progress=False)
+    assert read_inventory(tmp_path / "off" / "inventory.csv") == read_inventory(
+        with_opencv / "inventory.csv")
 
 
 def test_camera_on_without_camera_images_is_an_input_error(tmp_path) -> None:

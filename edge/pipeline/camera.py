@@ -110,10 +110,22 @@ class FrameDetections:
     scale: int
 
 
+def _opencv():
+    """OpenCV, which decodes the frames. Not a core dependency (the sim and oak extras install
+    it), and imported only here: a LiDAR-only run needs it not, and is spared its 15 MiB."""
+    try:
+        import cv2
+    except ImportError as exc:
+        raise ConfigError(
+            "the camera path decodes its frames with OpenCV, which is not installed: "
+            "pip install opencv-python-headless (or the oak extra), or use --camera off"
+        ) from exc
+    return cv2
+
+
 def decode_frame(frame: CameraFrame, scale: int) -> np.ndarray | None:
     """The frame's image as BGR uint8, JPEG at 1/scale of its size; None when undecodable."""
-    import cv2  # not at the top: a process without the camera path is spared its 15 MiB
-
+    cv2 = _opencv()
     buf = np.frombuffer(frame.data, np.uint8)
     if buf.size == 0:
         return None
@@ -140,7 +152,7 @@ class FrameDetector:
     image_size: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
-        import cv2  # noqa: F401  (loaded with the camera path, before a worker is forked)
+        _opencv()  # loaded with the camera path (before a worker is forked), or a clear error
 
     def detect(self, frame: CameraFrame, counters: Counter[str], seconds: Counter[str]
                ) -> FrameDetections | None:
