@@ -18,6 +18,7 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -110,9 +111,9 @@ class FrameDetections:
     scale: int
 
 
-def _opencv():
+def _opencv() -> ModuleType:
     """OpenCV, which decodes the frames. Not a core dependency (the sim and oak extras install
-    it), and imported only here: a LiDAR-only run needs it not, and is spared its 15 MiB."""
+    it), and imported only here: a LiDAR-only run does without it (and its 15 MiB)."""
     try:
         import cv2
     except ImportError as exc:
