@@ -210,7 +210,6 @@ class GyroLog:
         self._w: list[tuple[float, float, float]] = []
         self._q: list[tuple[float, float, float, float]] = []
         self._chunks: list[tuple[np.ndarray, np.ndarray]] = []  # (t int64 ns, wz rad/s)
-        self._reduced = 0
         self.skipped = 0
 
     def add(self, sensor_ns: int, data: xsens.MtData2) -> None:
@@ -230,11 +229,10 @@ class GyroLog:
         q = np.asarray(self._q, np.float64)
         wz = Rotation.from_quat(q[:, [1, 2, 3, 0]]).apply(np.asarray(self._w, np.float64))[:, 2]
         self._chunks.append((np.asarray(self._t, np.int64), wz))
-        self._reduced += len(self._t)
         self._t, self._w, self._q = [], [], []
 
     def __len__(self) -> int:
-        return self._reduced + len(self._t)
+        return sum(len(t) for t, _ in self._chunks) + len(self._t)
 
     def yaw(self) -> tuple[np.ndarray, np.ndarray]:
         """Times (int64 ns, sorted) and the integrated yaw rate (rad, trapezoid, from 0)."""
@@ -243,7 +241,6 @@ class GyroLog:
             return np.zeros(0, np.int64), np.zeros(0)
         t = np.concatenate([c[0] for c in self._chunks])
         wz = np.concatenate([c[1] for c in self._chunks])
-        self._chunks = [(t, wz)]
         if len(t) < 2:
             return t, np.zeros(len(t))
         order = np.argsort(t, kind="stable")
