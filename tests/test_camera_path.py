@@ -79,6 +79,20 @@ def test_each_window_takes_the_frame_nearest_its_mid_time() -> None:
     assert intake.counters["frames_unused"] == 20 - 11
 
 
+def test_a_peek_gives_the_frame_a_window_will_take_and_takes_nothing() -> None:
+    intake = CameraIntake(CameraPathConfig(enabled=True))
+    assert intake.newest_ns is None and intake.peek(T0) is None
+    for k in range(10):
+        intake.push(frame(k))
+    assert intake.newest_ns == T0 + 900_000_000
+    for t in (T0 + 520_000_000, T0 + 540_000_000, T0 + 560_000_000, T0 + 2_000_000_000):
+        before = Counter(intake.counters)
+        peeked = intake.peek(t)
+        assert intake.counters == before  # nothing counted, nothing released
+        assert peeked is intake.frame_for(t)
+    assert intake.peek(T0 + 540_000_000) is intake.frame_for(T0 + 540_000_000)  # the last one
+
+
 def test_a_frame_is_decoded_at_the_reduced_size_and_its_boxes_are_in_original_pixels() -> None:
     det = GreyDetector()
     counters: Counter[str] = Counter()

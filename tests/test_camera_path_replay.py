@@ -25,6 +25,8 @@ from edge.outputs.inventory import read_inventory
 from edge.perception.detection import Detection
 from edge.pipeline import window_queue
 from edge.pipeline.camera import DEFAULT_MODEL, REPO_ROOT, decode_frame
+from edge.pipeline.config import EdgeConfig
+from edge.pipeline.pipeline import Pipeline
 from edge.pipeline.run import rig_of, run_replay
 from edge.pipeline.window_pool import WindowPool
 from edge.pipeline.window_queue import WindowQueue
@@ -215,3 +217,58 @@ def test_camera_windows_in_a_worker_or_taken_back_match_in_process(sim, tmp_path
     for key in ("counts", "rejections", "pipeline"):
         assert json.dumps(inline.report[key]) == json.dumps(pooled.report[key]), key
     assert inline.report["pipeline"]["counters"]["candidates_camera"] > 0
+
+
+def _camera_pipeline(sim: Path, **kwargs) -> Pipeline:
+    """Every message of the camera recording pushed into a camera-path Pipeline(**kwargs)."""
+    config = EdgeConfig()
+    config = replace(config, camera=replace(config.camera, enabled=True))
+    pipeline = Pipeline(rig_of(sim / "recording.mcap"), config, **kwargs)
+    for msg in iter_raw(sim / "recording.mcap"):
+        pipeline.push(msg)
+    pipeline.finish()
+    return pipeline
+
+
+@pytest.mark.skipif(not MODEL.is_file(), reason=f"{MODEL} not built yet")
+@pytest.mark.parametrize(("split", "in_flight"), [(True, 2), (False, 0)])
+def test_with_detection_in_the_workers_only_this_process_never_opens_the_detector(
+        sim, monkeypatch, split, in_flight) -> None:
+    """``detect_here`` False (the daemon): a split window's frame is detected by the worker
+    before its parts run, most of them sent ahead while the window is being assembled, and a
+    window with a frame is never taken back from the worker (in_flight 0: none is sent until
+    this process must wait, then the worker gets it), so this process opens no onnxruntime
+    session; the map and every count are the same as in-process, where the one detector is
+    this process's."""
+    inline = _camera_pipeline(sim)
+    assert inline.settings.camera is not None and inline.settings.camera.detector is not None
+    monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)
+    pooled = _camera_pipeline(sim, measure_workers=1, split_windows=split, detect_here=False)
+    assert pooled.settings.camera is not None and pooled.settings.camera.detector is None
+    queue = pooled.window_queue
+    assert (queue.windows_split > 10) == split
+    if split:  # the frames sent ahead are those their windows take, all but a few
+        assert queue.early_detections - 3 <= queue.early_used <= queue.early_detections
+        assert queue.early_used >= 0.8 * inline.counters["windows_camera"]
+    else:
+        assert queue.early_detections == 0
+    assert pooled.counters["windows_camera"] == inline.counters["windows_camera"] > 10
+    assert pooled.counter_report() == inline.counter_report()
+    assert (pooled.counters, pooled.rejections) == (inline.counters, inline.rejections)
+    assert repr(pooled.tree_map.trees()) == repr(inline.tree_map.trees())
+
+
+@pytest.mark.parametrize("start", ["fork", "spawn"])
+def test_a_worker_that_cannot_open_the_detector_fails_the_pipeline_at_its_start(
+        sim, monkeypatch, tmp_path, start) -> None:
+    """With detection in the workers only, a missing model is the worker's error at its
+    start (the pool waits for it to be ready), raised where the pipeline is built, as it is
+    when this process opens the detector."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(window_queue, "WindowPool", functools.partial(WindowPool, start=start))
+    config = EdgeConfig()
+    config = replace(config, camera=replace(config.camera, enabled=True, model="no_such.onnx"))
+    rig = rig_of(sim / "recording.mcap")
+    for detect_here in (False, True):
+        with pytest.raises(InputError, match=r"camera.model: no_such.onnx not found"):
+            Pipeline(rig, config, measure_workers=1, detect_here=detect_here)

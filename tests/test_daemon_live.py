@@ -309,6 +309,7 @@ def test_live_daemon_matches_the_replay(recording, tmp_path):
     assert not diff.regressed, diff.format()
 
     lat = status["pipeline"]["latency_ms"]
+    report = json.loads((out / "report.json").read_text())
     figures = {
         "seconds": SECONDS,
         "recording": str(recording),
@@ -328,7 +329,9 @@ def test_live_daemon_matches_the_replay(recording, tmp_path):
         "rig_schedule": schedule,
         "shutdown_s": status["shutdown_s"],
         "thread_cpu_s": status["thread_cpu_s"],
-        "pipeline_timings_s": json.loads((out / "report.json").read_text())["timings_s"],
+        "peak_pss_mib": round(status.get("peak_pss_kib", 0) / 1024, 1),
+        "pipeline_timings_s": report["timings_s"],
+        "window_queue": report["window_queue"],
         "loadavg_1min_at_end": os.getloadavg()[0],
     }
     path = tmp_path / "live_figures.json"

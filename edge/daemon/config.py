@@ -143,7 +143,8 @@ class DaemonConfig:
     (what is left is counted and logged, and is in the recording), then the map and the outputs
     are written: keep it well below the unit's ``TimeoutStopSec``; ``measure_workers``: worker
     processes for each window's stem finding, camera association and breast-height measurement
-    (0: in the pipeline thread; 1 puts them on a second core, the map is the same);
+    (0: in the pipeline thread; 1 puts them on a second core, the map is the same; with
+    workers, the camera frames are detected in them only, so the daemon holds one detector);
     ``split_windows``: a window that finds the workers idle is measured in parts at once, one in
     the pipeline thread and one per worker (lower latency, the same map; see
     edge.pipeline.Pipeline);

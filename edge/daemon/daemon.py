@@ -144,7 +144,7 @@ class Daemon:
         site_name = self.config.site.name
         pipeline = Pipeline(self.rig, self.config, site_origin=self.config.site.origin,
                             measure_workers=dc.measure_workers,
-                            split_windows=dc.split_windows)
+                            split_windows=dc.split_windows, detect_here=False)
         self.worker = PipelineWorker(
             pipeline,
             self.queue,

@@ -342,6 +342,10 @@ class PipelineWorker:
             extra: dict[str, Any] = {
                 "edge": __version__,
                 "pipeline": p.counter_report(),
+                # where the windows ran: split in two, and their frames detected ahead
+                "window_queue": {"windows_split": p.window_queue.windows_split,
+                                 "early_detections": p.window_queue.early_detections,
+                                 "early_detections_used": p.window_queue.early_used},
                 "site_origin": list(p.site.origin) if p.site else None,
             }
             write_report(self.out_dir / "report.json", builder.build(p.tree_map, extra=extra))

@@ -140,20 +140,29 @@ def decode_frame(frame: CameraFrame, scale: int) -> np.ndarray | None:
     return image
 
 
-@dataclass(frozen=True)
+@dataclass
 class FrameDetector:
     """One frame's detections: the frame decoded (JPEG at 1/scale, see ``CameraPathConfig``),
     the detector run on it, the scores below ``config.score_threshold`` dropped, the boxes
     returned in pixels of the original image. It runs wherever the window's stage runs
-    (edge.pipeline.window_stage); pickled into a worker, an OnnxDetector opens its own session
-    there. ``image_size``: (width, height) px of frames that carry no calibration (the rig's)."""
+    (edge.pipeline.window_stage). ``detector`` None: the ONNX model ``config.model`` names,
+    opened where the first frame is detected or by ``prepare`` (so that a process that only
+    hands its frames to a worker opens no session of its own); pickled into a worker, an
+    OnnxDetector opens its own session there. ``image_size``: (width, height) px of frames
+    that carry no calibration (the rig's)."""
 
     config: CameraPathConfig
-    detector: Detector
+    detector: Detector | None = None
     image_size: tuple[int, int] | None = None
 
-    def __post_init__(self) -> None:
-        _opencv()  # loaded with the camera path (before a worker is forked), or a clear error
+    def prepare(self) -> Detector:
+        """OpenCV loaded and the detector opened (the config's model where none was given), in
+        this process: a ConfigError (no OpenCV) or InputError (no model) here rather than at
+        the first frame. Returns the detector."""
+        _opencv()
+        if self.detector is None:
+            self.detector = load_detector(self.config)
+        return self.detector
 
     def detect(self, frame: CameraFrame, counters: Counter[str], seconds: Counter[str]
                ) -> FrameDetections | None:
@@ -170,7 +179,7 @@ class FrameDetector:
             log.warning("camera frame %d (%s, %d bytes): undecodable, skipped", frame.sensor_ns,
                         frame.format, len(frame.data))
             return None
-        found = self.detector.detect(image)
+        found = self.prepare().detect(image)
         seconds["camera_detect"] += time.perf_counter() - decoded
         scale = scale if frame.format == "jpeg" else 1
         kept = [_scaled(d, scale) for d in found if d.score >= self.config.score_threshold]
@@ -185,7 +194,7 @@ class FrameDetector:
             return self.config.decode_scale
         cal = frame.calibration
         size = (cal.width, cal.height) if cal is not None else self.image_size
-        layout = getattr(self.detector, "layout", None)
+        layout = getattr(self.prepare(), "layout", None)
         input_hw = getattr(layout, "input_hw", None)
         if size is None or input_hw is None:
             return 1
@@ -218,6 +227,20 @@ class CameraIntake:
         """The frame nearest ``t_ns`` (int64 ns) within ``max_frame_age_s`` (the last window's
         frame included), or None (counted ``windows_without_frame``). Frames older than the
         chosen one are released undecoded (``frames_skipped``)."""
+        frame = self.peek(t_ns)
+        if frame is None:
+            self.counters["windows_without_frame"] += 1
+            return None
+        if frame is self._last:
+            return frame
+        while self._frames and self._frames[0].sensor_ns < frame.sensor_ns:
+            self._frames.popleft()
+            self.counters["frames_skipped"] += 1
+        self._last = self._frames.popleft()
+        return frame
+
+    def peek(self, t_ns: int) -> CameraFrame | None:
+        """The frame ``frame_for(t_ns)`` would give now, neither taken nor counted."""
         max_age = int(self.config.max_frame_age_s * 1e9)
         frame = self._nearest(t_ns)
         last = self._last
@@ -225,13 +248,13 @@ class CameraIntake:
                 and (frame is None or abs(last.sensor_ns - t_ns) <= abs(frame.sensor_ns - t_ns))):
             return last
         if frame is None or abs(frame.sensor_ns - t_ns) > max_age:
-            self.counters["windows_without_frame"] += 1
             return None
-        while self._frames and self._frames[0].sensor_ns < frame.sensor_ns:
-            self._frames.popleft()
-            self.counters["frames_skipped"] += 1
-        self._last = self._frames.popleft()
         return frame
+
+    @property
+    def newest_ns(self) -> int | None:
+        """The newest held frame's time (int64 ns), None when none is held."""
+        return self._frames[-1].sensor_ns if self._frames else None
 
     def _nearest(self, t_ns: int) -> CameraFrame | None:
         if not self._frames:

@@ -99,6 +99,15 @@ class LidarIntake:
         out += self._drain(final=False)
         return out
 
+    @property
+    def partial_window(self) -> tuple[int, int, int, int] | None:
+        """The window being assembled: its first point's time, its newest scan's first and last
+        points' times (int64 ns) and its scans so far; None before its first scan."""
+        if not self._scans:
+            return None
+        newest = self._scans[-1]
+        return self._scans[0].t_first_ns, newest.t_first_ns, newest.t_last_ns, len(self._scans)
+
     def flush(self) -> list[Window]:
         for rotation in self.assembler.flush():
             self._waiting.append(rotation)

@@ -40,7 +40,7 @@ from edge.measure.types import Rejection, StemObservation
 from edge.perception.detection import Detector
 from edge.perception.ground import GroundMap
 from edge.perception.projection import CameraView
-from edge.pipeline.camera import CameraIntake, FrameDetector, load_detector
+from edge.pipeline.camera import CameraIntake, FrameDetector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
@@ -66,6 +66,7 @@ class Pipeline:
         measure_workers: int = 0,
         max_pending: int = 4,
         split_windows: bool = False,
+        detect_here: bool = True,
     ) -> None:
         """``detector``: the camera path's stem detector (default: the ONNX model that
         ``config.camera.model`` names), used when ``config.camera.enabled``.
@@ -78,7 +79,16 @@ class Pipeline:
         window order, so the map is the same as in-process (0); a window is then fused
         (``windows``, ``window_t_ns``, ``observations``, the counters) once its results are
         back: ``push`` and ``poll`` fold in what is ready, ``finish`` waits for all of them and
-        stops the workers."""
+        stops the workers.
+
+        ``detect_here`` False (with workers): the camera frames are detected in the workers
+        only, a split window's too, and this process opens no detector of its own (the
+        daemon: one onnxruntime session in memory, not two); it then takes over only windows
+        without a frame when the workers fall behind. True: this process detects the frames of
+        the windows it runs itself. With ``detect_here`` False and ``split_windows``, a
+        window's frame goes to the worker for detection as soon as it is known, ahead of the
+        window's completion (``_detect_early``), so that the window's latency does not wait
+        for the detector."""
         self.rig = rig
         self.config = config or EdgeConfig()
         c = self.config
@@ -109,8 +119,11 @@ class Pipeline:
                     "intrinsics); add one to rig.toml or use --camera off"
                 )
             self.camera = CameraIntake(c.camera)
-            frame_detector = FrameDetector(c.camera, detector or load_detector(c.camera),
+            frame_detector = FrameDetector(c.camera, detector,
                                            (rig.camera.width, rig.camera.height))
+            detect_here = detect_here or not measure_workers
+            if detect_here:
+                frame_detector.prepare()  # before a worker is forked, which then has it too
         self.settings = WindowSettings(
             stems=c.stems, association=c.camera.association,
             keep_lidar_in_view=c.camera.keep_lidar_in_view, measure=c.measure,
@@ -119,8 +132,13 @@ class Pipeline:
             extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
             gnss_bias_fraction=c.pose.gnss_bias_fraction, camera=frame_detector,
         )
+        #: frames are sent for detection ahead of their windows (see _detect_early); the
+        #: window (its first point's time) whose frame was sent
+        self._early = self.camera is not None and not detect_here and split_windows
+        self._early_window: int | None = None
         self.window_queue = WindowQueue(self.settings, measure_workers, max_pending=max_pending,
-                                        split=split_windows, fuse=self._fuse,
+                                        split=split_windows, detect_here=detect_here,
+                                        fuse=self._fuse,
                                         timings=self.timings)
         #: with workers, message counts wait for the next window (so a checkpoint's counters
         #: are those at that window's assembly, as without them)
@@ -138,6 +156,8 @@ class Pipeline:
                 self.timings["lidar"] += time.perf_counter() - start
                 for window in windows:
                     self._process(window)
+                if self._early:
+                    self._detect_early()
                 if len(self.window_queue):
                     self.window_queue.poll()
             case LidarPacket():
@@ -238,6 +258,28 @@ class Pipeline:
                 job = replace(job, view=view, frame=frame)
         self.timings["prepare"] += time.perf_counter() - start
         return PendingWindow(window.t_last_ns, counters, job=job)
+
+    def _detect_early(self) -> None:
+        """Send the frame of the window being assembled for detection once it is known: when a
+        frame past the window's expected mid time has come, the frame nearest that time, as
+        ``CameraIntake.frame_for`` will choose it at the window's end. The expected end: the
+        newest scan's, plus one scan period (from the scans so far) for each scan still to
+        come of ``lidar.window_scans``. Where the window ends otherwise (cut short, or its mid
+        time nearer another frame), the detection goes unused and the window's own is made at
+        its end: the results are the same either way."""
+        assert self.camera is not None
+        partial = self.lidar.partial_window
+        if partial is None or partial[0] == self._early_window or partial[3] < 2:
+            return
+        t_first, newest_first, newest_last, n = partial
+        period = (newest_first - t_first) / (n - 1)
+        t_mid = (t_first + newest_last + int((self.config.lidar.window_scans - n) * period)) // 2
+        newest = self.camera.newest_ns
+        if newest is None or newest < t_mid:
+            return
+        self._early_window = t_first
+        if (frame := self.camera.peek(t_mid)) is not None:
+            self.window_queue.detect_early(frame)
 
     def _fuse(self, pending: PendingWindow) -> None:
         """One window into the map: its counts, its rejections and its observations."""

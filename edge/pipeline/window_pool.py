@@ -7,8 +7,10 @@ pipeline submits each window's job and folds the results into the tree map in su
 worker's timing.
 
 The worker talks on a pair of pipes (length-prefixed pickles: the WindowSettings first, then
-one WindowJob per message; one reply per job, in order). It is started one of two ways
-(``start``):
+one WindowJob, or DetectionJob, per message; one reply per message, in order, the first saying
+that the worker is ready: it has loaded what the settings need, the camera path's detector
+included, so that a worker that cannot start fails the pool's construction with the error that
+stopped it). It is started one of two ways (``start``):
 
 - ``spawn``: a fresh interpreter, ``python -m edge.pipeline.window_pool``, a plain subprocess
   rather than multiprocessing: nothing of the parent is re-imported or forked, so it is safe
@@ -43,7 +45,15 @@ from typing import BinaryIO, Literal
 
 from edge import heap
 from edge.errors import EdgeError
-from edge.pipeline.window_stage import WindowJob, WindowResult, WindowSettings, run_window
+from edge.pipeline.window_stage import (
+    DetectionJob,
+    DetectionResult,
+    WindowJob,
+    WindowResult,
+    WindowSettings,
+    detect_frame,
+    run_window,
+)
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +99,10 @@ def _read(stream: BinaryIO) -> object | None:
 class WindowPool:
     """A worker process running ``run_window`` on the jobs it is given, with ``settings``.
 
-    ``submit`` returns a Future of the job's WindowResult; the replies come in submission order.
+    The constructor returns once the worker is ready (it raises what stopped the worker from
+    getting ready, e.g. the camera path's InputError for a missing model). ``submit`` returns a
+    Future of the job's WindowResult (a DetectionJob's: its DetectionResult); the replies come in
+    submission order.
     A job is pickled in the caller and written to the worker by the pool's writer thread: a
     window's points are several times a pipe's buffer, and the worker reads the next job only
     when it is done with the last, so the caller never waits for it. ``close`` stops the
@@ -106,7 +119,8 @@ class WindowPool:
             self._proc, self._in, self._out = _fork_worker()
         else:
             self._proc, self._in, self._out = _spawn_worker()
-        self._futures: deque[Future[WindowResult]] = deque()
+        self._ready: Future[None] = Future()
+        self._futures: deque[Future] = deque([self._ready])
         self.replies = 0
         self._lock = threading.Lock()
         self._closed = False
@@ -118,9 +132,14 @@ class WindowPool:
                                         daemon=True)
         self._writer.start()
         self._reader.start()
+        try:
+            self._ready.result()
+        except BaseException:
+            self.close()
+            raise
 
-    def submit(self, job: WindowJob) -> Future[WindowResult]:
-        future: Future[WindowResult] = Future()
+    def submit(self, job: WindowJob | DetectionJob) -> Future[WindowResult | DetectionResult]:
+        future: Future[WindowResult | DetectionResult] = Future()
         data = _pickle(job)
         with self._lock:
             if self._closed or self._proc.poll() is not None:
@@ -161,8 +180,9 @@ class WindowPool:
         with self._lock:
             left, self._futures = list(self._futures), deque()
         for future in left:
+            what = "before it was ready" if future is self._ready else "with a window unprocessed"
             future.set_exception(WindowWorkerError(
-                f"the window worker exited (status {code}) with a window unprocessed"))
+                f"the window worker exited (status {code}) {what}"))
             self.replies += 1
 
     def close(self) -> None:
@@ -248,15 +268,29 @@ class _Forked:
             os.kill(self.pid, signal.SIGKILL)
 
 
+def _run(job: object, settings: WindowSettings) -> object:
+    """What the worker replies to a message: None to the settings (it is ready, the camera
+    path's detector loaded), a DetectionResult to a DetectionJob, else the job's WindowResult."""
+    if job is settings:
+        if settings.camera is not None:
+            settings.camera.prepare()
+        return None
+    if isinstance(job, DetectionJob):
+        return detect_frame(job, settings)
+    return run_window(job, settings)  # type: ignore[arg-type]
+
+
 def _serve(inp: BinaryIO, out: BinaryIO) -> int:
-    """The worker's loop: read the settings, then run windows until the input ends."""
+    """The worker's loop: read the settings and get ready, then run windows until the input
+    ends."""
     settings = _read(inp)
     if not isinstance(settings, WindowSettings):
         return 2
     trimmer = heap.HeapTrimmer()  # the frames' and windows' buffers back to the system
-    while (job := _read(inp)) is not None:
+    job: object = settings
+    while job is not None:
         try:
-            reply: tuple[str, object] = ("ok", run_window(job, settings))  # type: ignore[arg-type]
+            reply: tuple[str, object] = ("ok", _run(job, settings))
         except Exception as exc:  # raised in the caller by the job's Future
             reply = ("error", exc)
         try:
@@ -268,6 +302,7 @@ def _serve(inp: BinaryIO, out: BinaryIO) -> int:
         except BrokenPipeError:
             return 0
         trimmer.maybe()
+        job = _read(inp)
     return 0
 
 

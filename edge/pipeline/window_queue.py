@@ -1,8 +1,8 @@
 """The windows between their preparation and their fusion: where each window's job runs (in this
 process, in a worker of edge.pipeline.window_pool, or in parts in both) and the order its result
 is fused in (window order, so the map is the same wherever the jobs ran). A window's camera
-frame travels in its job and is detected where the job runs (a split window's here, before its
-parts are sent: they share the detections).
+frame travels in its job and is detected where the job runs (a split window's before its parts
+are sent, here or, with ``detect_here`` False, in a worker: the parts share the detections).
 """
 
 from __future__ import annotations
@@ -13,16 +13,23 @@ from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from edge.pipeline.window_pool import WindowPool, WindowWorkerError
 from edge.pipeline.window_stage import (
+    DetectionJob,
+    DetectionResult,
     WindowJob,
     WindowResult,
     WindowSettings,
+    detected,
     merge_parts,
     run_window,
     with_detections,
 )
+
+if TYPE_CHECKING:
+    from drivers.messages import CameraFrame
 
 log = logging.getLogger(__name__)
 
@@ -48,18 +55,28 @@ class WindowQueue:
     what is ready); at most ``max_pending`` windows wait, and when the workers fall behind this
     process takes the newest job not sent yet itself. ``split``: a window that comes while none
     is waiting is run at once in parts, one here and one in each worker (``WindowJob.part``).
-    Seconds waited for the workers go into ``timings["worker_wait"]``."""
+    ``detect_here`` False: no frame is detected in this process (a split window's goes to the
+    first worker first, and only windows without a frame are taken over from the workers), so
+    that this process never opens the detector. Seconds waited for the workers go into
+    ``timings["worker_wait"]``."""
 
     #: jobs in a worker's pipe or in progress at most: the others wait here, so that this
     #: process can take them itself when the workers fall behind (``_collect``)
     IN_FLIGHT_PER_WORKER = 2
 
     def __init__(self, settings: WindowSettings, workers: int, *, max_pending: int, split: bool,
-                 fuse: Callable[[PendingWindow], None], timings: Counter[str]) -> None:
+                 fuse: Callable[[PendingWindow], None], timings: Counter[str],
+                 detect_here: bool = True) -> None:
         self.settings = settings
+        self.detect_here = detect_here or not workers
         self.max_pending = max_pending
         self.split = split
         self.windows_split = 0  # windows run in parts
+        #: frames sent for detection before their window was complete (``detect_early``), and
+        #: those whose window used the result
+        self.early_detections = 0
+        self.early_used = 0
+        self._early: dict[int, Future[DetectionResult]] = {}  # by the frame's time
         self._fuse = fuse
         self._timings = timings
         self._pools = [WindowPool(settings) for _ in range(workers)]
@@ -78,10 +95,31 @@ class WindowQueue:
             self._fuse(pending)
             return
         self._pending.append(pending)
+        early = self._take_early(pending.job)
         if self.split and len(self._pending) == 1:
-            self._run_split(pending)
+            self._run_split(pending, early)
         self._send()
         self._collect(block_above=self.max_pending)
+
+    def detect_early(self, frame: CameraFrame) -> None:
+        """Have the first worker detect ``frame`` now, ahead of the window that is to take it
+        (with ``detect_here`` False; a frame sent once is not sent again): a split window whose
+        frame it is then waits only for what is left of its detection. A window that is not
+        split leaves it unused (its worker detects the frame with the job)."""
+        if self.detect_here or not self._pools or frame.sensor_ns in self._early:
+            return
+        self._early[frame.sensor_ns] = self._pools[0].submit(DetectionJob(frame))
+        self.early_detections += 1
+
+    def _take_early(self, job: WindowJob | None) -> Future[DetectionResult] | None:
+        """The early detection of ``job``'s frame, if any, taken; those of earlier frames,
+        which no later window takes, are dropped."""
+        if job is None or job.frame is None or not self._early:
+            return None
+        t = job.frame.sensor_ns
+        for stale in [k for k in self._early if k < t]:
+            del self._early[stale]
+        return self._early.pop(t, None)
 
     def poll(self) -> int:
         """Send what can be sent and fuse the windows whose results are in; returns the windows
@@ -104,6 +142,7 @@ class WindowQueue:
             pool.close()
         self._pools = []
         self._pending.clear()
+        self._early.clear()
 
     def _send(self) -> None:
         """Submit the queued windows' jobs to the workers, in window order, while fewer than
@@ -114,10 +153,14 @@ class WindowQueue:
                 continue
             if in_flight >= self.IN_FLIGHT_PER_WORKER * len(self._pools):
                 return
-            self._sent += 1
-            pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
-            pending.job = None
+            self._submit(pending)
             in_flight += 1
+
+    def _submit(self, pending: PendingWindow) -> None:
+        """Send a window's job to the next worker (round robin)."""
+        self._sent += 1
+        pending.future = self._pools[self._sent % len(self._pools)].submit(pending.job)
+        pending.job = None
 
     def _run_here(self, pending: PendingWindow) -> None:
         """Run a window's job in this process."""
@@ -125,16 +168,30 @@ class WindowQueue:
         assert job is not None
         pending.result = self._result_of(pending, lambda: run_window(job, self.settings))
 
-    def _run_split(self, pending: PendingWindow) -> None:
+    def _run_split(self, pending: PendingWindow,
+                   early: Future[DetectionResult] | None = None) -> None:
         """Run a window's job in parts, the first here while the workers run the others (none
         of them has another job: nothing else is waiting), and join their results. Its frame
-        is detected here first, for all parts."""
+        is detected first, for all parts: here, or in the first worker (``detect_here``;
+        ``early``: the frame's detection sent ahead, ``detect_early``)."""
         job, pending.job = pending.job, None
         assert job is not None
         camera: Counter[str] = Counter()
         seconds: Counter[str] = Counter()
         try:
-            job = with_detections(job, self.settings, camera, seconds)
+            if self.detect_here or job.frame is None:
+                job = with_detections(job, self.settings, camera, seconds)
+            else:
+                start = time.perf_counter()
+                if early is not None:
+                    self.early_used += 1
+                else:
+                    early = self._pools[0].submit(DetectionJob(job.frame))
+                found = early.result()
+                self._timings["worker_wait"] += time.perf_counter() - start
+                job, camera, seconds = detected(job, found.found), found.camera, found.seconds
+        except WindowWorkerError:
+            raise
         except Exception as exc:
             pending.result = self._failed(pending, exc)
             return
@@ -182,11 +239,14 @@ class WindowQueue:
                     break
                 # rather than wait for the workers, take the newest job not sent yet (the
                 # workers go on with theirs; the results are the same wherever a job runs)
-                unsent = [p for p in self._pending if p.job is not None]
+                unsent = [p for p in self._pending if p.job is not None
+                          and (self.detect_here or p.job.frame is None)]
                 if unsent:
                     self._run_here(unsent[-1])
                     self._send()
                     continue
+                if head.job is not None:  # its frame may not be detected here: a worker's
+                    self._submit(head)
             if head.future is not None:
                 start = time.perf_counter()
                 head.result = self._result_of(head, head.future.result)

@@ -30,7 +30,7 @@ from edge.perception.projection import CameraView
 
 if TYPE_CHECKING:
     from drivers.messages import CameraFrame
-    from edge.pipeline.camera import FrameDetector
+    from edge.pipeline.camera import FrameDetections, FrameDetector
 
 Result = StemObservation | Rejection
 
@@ -133,10 +133,42 @@ def with_detections(job: WindowJob, settings: WindowSettings, camera: Counter[st
     if job.frame is None:
         return job
     assert settings.camera is not None  # the pipeline attaches frames with the camera path on
-    found = settings.camera.detect(job.frame, camera, seconds)
+    return detected(job, settings.camera.detect(job.frame, camera, seconds))
+
+
+def detected(job: WindowJob, found: FrameDetections | None) -> WindowJob:
+    """``job`` with ``found``, its frame's detections, in place of the frame (None: the frame
+    was undecodable, the window goes to the LiDAR-only finder)."""
     if found is None:
         return replace(job, frame=None, view=None)
     return replace(job, frame=None, detections=found.detections, mask_scale=found.scale)
+
+
+@dataclass(frozen=True)
+class DetectionJob:
+    """A window's camera frame, only to be detected where the detector is (``detect_frame``):
+    for a window split between processes whose own process opens no detector."""
+
+    frame: CameraFrame
+
+
+@dataclass
+class DetectionResult:
+    """A DetectionJob's result: the frame's detections (None: undecodable), and the counts
+    and seconds of the detection (see ``FrameDetector.detect``)."""
+
+    found: FrameDetections | None
+    camera: Counter[str]
+    seconds: Counter[str]
+
+
+def detect_frame(request: DetectionJob, settings: WindowSettings) -> DetectionResult:
+    """The DetectionJob's frame detected by ``settings.camera``."""
+    assert settings.camera is not None
+    camera: Counter[str] = Counter()
+    seconds: Counter[str] = Counter()
+    return DetectionResult(settings.camera.detect(request.frame, camera, seconds), camera,
+                           seconds)
 
 
 def merge_parts(parts: list[WindowResult]) -> WindowResult:
