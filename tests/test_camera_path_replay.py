@@ -230,16 +230,26 @@ def _camera_pipeline(sim: Path, **kwargs) -> Pipeline:
     return pipeline
 
 
+@pytest.fixture(scope="module")
+def float_sim(tmp_path_factory) -> Path:
+    """RTK float: the GNSS sigma keeps sweeps from being merged, each is its own window."""
+    out = tmp_path_factory.mktemp("camsim_float")
+    simulate(out, SimConfig(seed=12, seconds=6.0, camera=True, gnss_mode="rtk-float"))
+    return out
+
+
 @pytest.mark.skipif(not MODEL.is_file(), reason=f"{MODEL} not built yet")
-@pytest.mark.parametrize(("split", "in_flight"), [(True, 2), (False, 0)])
+@pytest.mark.parametrize(("drive", "split", "in_flight"),
+                         [("sim", True, 2), ("sim", False, 0), ("float_sim", True, 2)])
 def test_with_detection_in_the_workers_only_this_process_never_opens_the_detector(
-        sim, monkeypatch, split, in_flight) -> None:
+        request, monkeypatch, drive, split, in_flight) -> None:
     """``detect_here`` False (the daemon): a split window's frame is detected by the worker
-    before its parts run, most of them sent ahead while the window is being assembled, and a
-    window with a frame is never taken back from the worker (in_flight 0: none is sent until
-    this process must wait, then the worker gets it), so this process opens no onnxruntime
-    session; the map and every count are the same as in-process, where the one detector is
-    this process's."""
+    before its parts run, most of them sent ahead while the window is being assembled (windows
+    of five sweeps, and single sweeps under RTK float), and a window with a frame is never
+    taken back from the worker (in_flight 0: none is sent until this process must wait, then
+    the worker gets it), so this process opens no onnxruntime session; the map and every count
+    are the same as in-process, where the one detector is this process's."""
+    sim = request.getfixturevalue(drive)
     inline = _camera_pipeline(sim)
     assert inline.settings.camera is not None and inline.settings.camera.detector is not None
     monkeypatch.setattr(WindowQueue, "IN_FLIGHT_PER_WORKER", in_flight)
@@ -247,6 +257,8 @@ def test_with_detection_in_the_workers_only_this_process_never_opens_the_detecto
     assert pooled.settings.camera is not None and pooled.settings.camera.detector is None
     queue = pooled.window_queue
     assert (queue.windows_split > 10) == split
+    if drive == "float_sim":  # every sweep its own window
+        assert inline.windows >= 0.9 * inline.lidar.counters["scans"]
     if split:  # the frames sent ahead are those their windows take, all but a few
         assert queue.early_detections - 3 <= queue.early_used <= queue.early_detections
         assert queue.early_used >= 0.8 * inline.counters["windows_camera"]

@@ -46,6 +46,12 @@ class ScanAssembler:
         self._current.append(packet)
         return done
 
+    @property
+    def first_packet_ns(self) -> int | None:
+        """The sensor time (int64 ns) of the first packet of the rotation being assembled, None
+        before its first packet."""
+        return self._current[0].sensor_ns if self._current else None
+
     def flush(self) -> list[list[LidarPacket]]:
         """Return the partial rotation held so far (zero or one) and start afresh."""
         done = [self._current] if self._current else []

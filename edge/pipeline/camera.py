@@ -211,6 +211,10 @@ class CameraIntake:
         self.counters: Counter[str] = Counter()
         self._frames: deque[CameraFrame] = deque()
         self._last: CameraFrame | None = None  # the frame the last window took
+        #: the newest frame's time, and its spacing from the one before (int64 ns; None: not
+        #: known yet)
+        self.newest_ns: int | None = None
+        self.period_ns: int | None = None
 
     def push(self, frame: CameraFrame) -> None:
         self.counters["frames"] += 1
@@ -218,6 +222,9 @@ class CameraIntake:
             self.counters["frames_out_of_order"] += 1
             return
         self._frames.append(frame)
+        if self.newest_ns is not None:
+            self.period_ns = frame.sensor_ns - self.newest_ns
+        self.newest_ns = frame.sensor_ns
         horizon = frame.sensor_ns - int(self.config.buffer_s * 1e9)
         while self._frames and self._frames[0].sensor_ns < horizon:
             self._frames.popleft()
@@ -250,11 +257,6 @@ class CameraIntake:
         if frame is None or abs(frame.sensor_ns - t_ns) > max_age:
             return None
         return frame
-
-    @property
-    def newest_ns(self) -> int | None:
-        """The newest held frame's time (int64 ns), None when none is held."""
-        return self._frames[-1].sensor_ns if self._frames else None
 
     def _nearest(self, t_ns: int) -> CameraFrame | None:
         if not self._frames:

@@ -90,6 +90,7 @@ class LidarIntake:
         self.counters: Counter[str] = Counter()
         self._waiting: deque[list[LidarPacket]] = deque()
         self._scans: list[Scan] = []
+        self._last_scan: Scan | None = None  # the newest scan formed (expected_window)
 
     def push(self, packet: LidarPacket) -> list[Window]:
         out: list[Window] = []
@@ -99,14 +100,28 @@ class LidarIntake:
         out += self._drain(final=False)
         return out
 
-    @property
-    def partial_window(self) -> tuple[int, int, int, int] | None:
-        """The window being assembled: its first point's time, its newest scan's first and last
-        points' times (int64 ns) and its scans so far; None before its first scan."""
-        if not self._scans:
+    def expected_window(self) -> tuple[int, int] | None:
+        """The window to complete next, as far as it is known yet: (a key of it, its expected
+        mid time) in int64 ns, or None. A window of merged scans, from its scans so far (two at
+        least; the key: its first point's time): its newest scan's end plus one scan period
+        for each scan still to come of ``window_scans``. While scans are not merged (the last
+        one's GNSS sigma was over ``merge_max_pose_sigma_m``: each scan is a window), the next
+        rotation's (the key: its first packet's time): that time plus half the last scan's
+        span."""
+        if len(self._scans) >= 2:
+            t_first, newest, n = self._scans[0].t_first_ns, self._scans[-1], len(self._scans)
+            period = (newest.t_first_ns - t_first) / (n - 1)
+            t_last = newest.t_last_ns + int((self.config.window_scans - n) * period)
+            return t_first, (t_first + t_last) // 2
+        if self._scans or self._last_scan is None:
             return None
-        newest = self._scans[-1]
-        return self._scans[0].t_first_ns, newest.t_first_ns, newest.t_last_ns, len(self._scans)
+        last = self._last_scan
+        if last.pose_sigma_m <= self.config.merge_max_pose_sigma_m:
+            return None
+        t0 = self._waiting[0][0].sensor_ns if self._waiting else self.assembler.first_packet_ns
+        if t0 is None:
+            return None
+        return t0, t0 + (last.t_last_ns - last.t_first_ns) // 2
 
     def flush(self) -> list[Window]:
         for rotation in self.assembler.flush():
@@ -131,6 +146,7 @@ class LidarIntake:
                 scan = self._scan(rotation)
             if scan is None:
                 continue
+            self._last_scan = scan
             if scan.pose_sigma_m > self.config.merge_max_pose_sigma_m:
                 if self._scans:
                     out.append(self._window())

@@ -132,8 +132,8 @@ class Pipeline:
             extrinsic_sigma_rpy_rad=tuple(float(v) for v in np.radians(lidar.sigma_rpy_deg)),
             gnss_bias_fraction=c.pose.gnss_bias_fraction, camera=frame_detector,
         )
-        #: frames are sent for detection ahead of their windows (see _detect_early); the
-        #: window (its first point's time) whose frame was sent
+        #: frames are sent for detection ahead of their windows (see _detect_early); the key
+        #: of the window whose frame was sent (LidarIntake.expected_window)
         self._early = self.camera is not None and not detect_here and split_windows
         self._early_window: int | None = None
         self.window_queue = WindowQueue(self.settings, measure_workers, max_pending=max_pending,
@@ -259,27 +259,29 @@ class Pipeline:
         self.timings["prepare"] += time.perf_counter() - start
         return PendingWindow(window.t_last_ns, counters, job=job)
 
+    #: how much (ns) a camera frame's spacing may vary, for _detect_early
+    FRAME_JITTER_NS = 5_000_000
+
     def _detect_early(self) -> None:
-        """Send the frame of the window being assembled for detection once it is known: when a
-        frame past the window's expected mid time has come, the frame nearest that time, as
-        ``CameraIntake.frame_for`` will choose it at the window's end. The expected end: the
-        newest scan's, plus one scan period (from the scans so far) for each scan still to
-        come of ``lidar.window_scans``. Where the window ends otherwise (cut short, or its mid
-        time nearer another frame), the detection goes unused and the window's own is made at
-        its end: the results are the same either way."""
+        """Send the frame of the window to complete next for detection once it is known: the
+        frame nearest the window's expected mid time (``LidarIntake.expected_window``), as
+        ``CameraIntake.frame_for`` will choose it at the window's end, once no later frame can
+        be nearer (one past the mid time has come, or the next one, a frame period after the
+        newest, would be farther by more than ``FRAME_JITTER_NS``). Where the window ends
+        otherwise (cut short, or its mid time nearer another frame), the detection goes unused
+        and the window's own is made at its end: the results are the same either way."""
         assert self.camera is not None
-        partial = self.lidar.partial_window
-        if partial is None or partial[0] == self._early_window or partial[3] < 2:
+        expected = self.lidar.expected_window()
+        if expected is None or expected[0] == self._early_window:
             return
-        t_first, newest_first, newest_last, n = partial
-        period = (newest_first - t_first) / (n - 1)
-        t_mid = (t_first + newest_last + int((self.config.lidar.window_scans - n) * period)) // 2
-        newest = self.camera.newest_ns
-        if newest is None or newest < t_mid:
+        t_mid, newest, period = expected[1], self.camera.newest_ns, self.camera.period_ns
+        if newest is None or (frame := self.camera.peek(t_mid)) is None:
             return
-        self._early_window = t_first
-        if (frame := self.camera.peek(t_mid)) is not None:
-            self.window_queue.detect_early(frame)
+        if newest < t_mid and (period is None or newest + period - t_mid
+                               <= abs(frame.sensor_ns - t_mid) + self.FRAME_JITTER_NS):
+            return
+        self._early_window = expected[0]
+        self.window_queue.detect_early(frame)
 
     def _fuse(self, pending: PendingWindow) -> None:
         """One window into the map: its counts, its rejections and its observations."""
