@@ -152,12 +152,13 @@ class Pipeline:
         match msg:
             case LidarPacket(port=port) if port == VELODYNE_DATA_PORT:
                 start = time.perf_counter()
+                scans = self.lidar.counters["scans"]
                 windows = self.lidar.push(msg)
                 self.timings["lidar"] += time.perf_counter() - start
                 for window in windows:
                     self._process(window)
-                if self._early:
-                    self._detect_early()
+                if self._early and self.lidar.counters["scans"] != scans:
+                    self._detect_early()  # the next window's expected mid time moved
                 if len(self.window_queue):
                     self.window_queue.poll()
             case LidarPacket():
@@ -169,6 +170,8 @@ class Pipeline:
                     self.gyro.add(msg.sensor_ns, data)
             case CameraFrame() if self.camera is not None:
                 self.camera.push(msg)
+                if self._early:
+                    self._detect_early()
             case CameraFrame():
                 self._msg_counters["camera_frames_unused"] += 1
 
@@ -263,7 +266,8 @@ class Pipeline:
     FRAME_JITTER_NS = 5_000_000
 
     def _detect_early(self) -> None:
-        """Send the frame of the window to complete next for detection once it is known: the
+        """Send the frame of the window to complete next for detection once it is known (called
+        when a scan is formed and when a frame comes, the only times that can change it): the
         frame nearest the window's expected mid time (``LidarIntake.expected_window``), as
         ``CameraIntake.frame_for`` will choose it at the window's end, once no later frame can
         be nearer (one past the mid time has come, or the next one, a frame period after the

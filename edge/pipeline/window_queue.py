@@ -68,7 +68,7 @@ class WindowQueue:
                  fuse: Callable[[PendingWindow], None], timings: Counter[str],
                  detect_here: bool = True) -> None:
         self.settings = settings
-        self.detect_here = detect_here or not workers
+        self.detect_here = detect_here
         self.max_pending = max_pending
         self.split = split
         self.windows_split = 0  # windows run in parts
