@@ -68,6 +68,8 @@ class GnssRig:
     xyz: Vec3
     heading_sigma_deg: float = 0.2
     time_offset_s: float = 0.0
+    #: taken off every GNSS heading (deg; report.json ``heading_check`` estimates what is left)
+    heading_offset_deg: float = 0.0
 
 
 @dataclass(frozen=True)

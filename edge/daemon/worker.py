@@ -347,6 +347,7 @@ class PipelineWorker:
                                  "early_detections": p.window_queue.early_detections,
                                  "early_detections_used": p.window_queue.early_used},
                 "site_origin": list(p.site.origin) if p.site else None,
+                "heading_check": p.heading_report(),
             }
             write_report(self.out_dir / "report.json", builder.build(p.tree_map, extra=extra))
         log.info("outputs: %d trees -> %s%s", len(rows), self.out_dir / "inventory.csv",

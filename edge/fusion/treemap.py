@@ -82,6 +82,9 @@ class TreeMap:
         self.batches = 0
         self.clock_ns: int | None = None
         self.last_removed: list[int] = []
+        #: the last update's track per observation given (-1: skipped), and its merges (kept, gone)
+        self.last_assigned: list[int] = []
+        self.last_merged: list[tuple[int, int]] = []
         #: observations skipped as unusable, by reason (see :func:`invalid_reason`)
         self.skipped: Counter[str] = Counter()
         self._dirty: set[int] = set()
@@ -150,17 +153,18 @@ class TreeMap:
         touched: set[int] = set()
         removed_confirmed: set[int] = set()
         usable = []
-        for obs in observations:
+        self.last_assigned, self.last_merged = [-1] * len(observations), []
+        for k, obs in enumerate(observations):
             reason = invalid_reason(obs)
             if reason is None:
-                usable.append(obs)
+                usable.append((k, obs))
             else:
                 self.skipped[reason] += 1
                 log.warning("skipped an observation at t_ns=%d: %s", obs.t_ns, reason)
         if usable:
-            batch = sorted(
-                usable, key=lambda o: (o.t_ns, o.east_m, o.north_m, o.dbh_cm, o.n_points)
-            )
+            usable.sort(key=lambda ko: (ko[1].t_ns, ko[1].east_m, ko[1].north_m,
+                                        ko[1].dbh_cm, ko[1].n_points))
+            batch = [obs for _, obs in usable]
             now = max(o.t_ns for o in batch)
             self.clock_ns = now if self.clock_ns is None else max(self.clock_ns, now)
             tau = math.inf
@@ -182,6 +186,7 @@ class TreeMap:
                 track = self._tracks[track_id]
                 self._grid.put(track_id, track.x[0], track.x[1])
                 touched.add(track_id)
+                self.last_assigned[usable[i][0]] = track_id
             removed_confirmed |= self._merge(sorted(touched), touched)
             for track_id in touched:
                 if self._tracks[track_id].status is TrackStatus.CONFIRMED:
@@ -190,11 +195,8 @@ class TreeMap:
         self.batches += 1
         self._dirty |= touched
         self.last_removed = sorted(removed_confirmed)
-        return sorted(
-            i
-            for i in touched
-            if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED
-        )
+        return sorted(i for i in touched
+                      if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED)
 
     def _associate(
         self,
@@ -298,6 +300,7 @@ class TreeMap:
                 if gone.status is TrackStatus.CONFIRMED:
                     removed.add(gone.track_id)
                 keep.absorb(gone, self.config)
+                self.last_merged.append((keep.track_id, gone.track_id))
                 self._remove(gone.track_id)
                 self._grid.put(keep.track_id, keep.x[0], keep.x[1])
                 touched.discard(gone.track_id)

@@ -163,6 +163,7 @@ def run_replay(
     report["checkpoint"] = resumed
     offset = rig.gnss.time_offset_s if rig.gnss is not None else 0.0
     report["time_alignment"] = alignment_report(pipeline.track, pipeline.gyro, offset)
+    report["heading_check"] = pipeline.heading_report()
     if mesh is not None:  # DIR/consensus.csv and DIR/mesh.json after the linger
         report["mesh"] = mesh.finish(pipeline, out)
     write_report(out / "report.json", report)

@@ -55,15 +55,16 @@ def deskew(
     if extra:
         at_extra = _take(poses, slice(len(times), None))
         poses = _take(poses, slice(0, len(times)))
+    # one transform per grid cell, LiDAR frame -> site: R_site_base R_base_lidar and the
+    # LiDAR origin R_site_base t_base_lidar + p_site_base, gathered once per point
     R_base_lidar = lidar.rotation()
     t_base_lidar = np.asarray(lidar.xyz, float)
-    p_base = np.asarray(xyz_lidar, float) @ R_base_lidar.T + t_base_lidar
-    # np.take of flat rows: the same gather as poses.R_site_base[inverse], at half its cost
-    R = np.take(poses.R_site_base.reshape(-1, 9), inverse, axis=0).reshape(-1, 3, 3)
-    site = np.einsum("nij,nj->ni", R, p_base) + np.take(poses.p_site_base, inverse, axis=0)
+    R_site_lidar = poses.R_site_base @ R_base_lidar
     origin_site = np.einsum("kij,j->ki", poses.R_site_base, t_base_lidar) + poses.p_site_base
-    return (site, np.take(origin_site, inverse, axis=0), np.take(poses.valid, inverse),
-            at_extra)
+    R = np.take(R_site_lidar.reshape(-1, 9), inverse, axis=0).reshape(-1, 3, 3)
+    origin = np.take(origin_site, inverse, axis=0)
+    site = np.einsum("nij,nj->ni", R, np.asarray(xyz_lidar, float)) + origin
+    return site, origin, np.take(poses.valid, inverse), at_extra
 
 
 def _take(poses: Poses, sel: slice) -> Poses:

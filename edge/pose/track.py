@@ -69,6 +69,7 @@ class PoseTrack:
         self._lever = np.zeros(3) if gnss is None else np.asarray(gnss.xyz, float)
         self._offset_ns = 0 if gnss is None else round(gnss.time_offset_s * 1e9)
         self._heading_sigma = np.radians(0.2 if gnss is None else gnss.heading_sigma_deg)
+        self._heading_offset_deg = 0.0 if gnss is None else gnss.heading_offset_deg
         self.R_base_imu = None if imu is None else imu.rotation()
         self._max_gap_ns = int(max_gap_s * 1e9)
         self._imu_yaw_sigma = np.radians(imu_yaw_sigma_deg)
@@ -96,8 +97,10 @@ class PoseTrack:
             self._fix_imu.clear()  # out of order: the indices moved
 
     def add_heading(self, t_ns: int, heading_deg: float) -> None:
-        """A GNSS true heading of the base x axis, degrees clockwise from north."""
-        if not self._headings.append(t_ns + self._offset_ns, np.pi / 2 - np.radians(heading_deg)):
+        """A GNSS true heading of the base x axis, degrees clockwise from north (the rig's
+        ``[gnss] heading_offset_deg`` is taken off it)."""
+        yaw = np.pi / 2 - np.radians(heading_deg - self._heading_offset_deg)
+        if not self._headings.append(t_ns + self._offset_ns, yaw):
             self._heading_imu_yaw.clear()
 
     def add_attitude(self, t_ns: int, q_wxyz: tuple[float, float, float, float]) -> None:
@@ -227,6 +230,12 @@ class PoseTrack:
             )
         p_base = antenna - R @ self._lever
         return Poses(t, R, p_base, cov, sigma_up, yaw_sigma, valid)
+
+    def antenna_at(self, t_ns: int) -> np.ndarray:
+        """The GNSS antenna's position (site ENU m, (3,)) at ``t_ns``: the base pose's, lever
+        arm included (what a heading error turns the scans about)."""
+        poses = self.at(np.array([t_ns]))
+        return poses.p_site_base[0] + poses.R_site_base[0] @ self._lever
 
     #: fixes (at most, within the last second) whose least-squares slope is the velocity that
     #: propagates the newest fix
