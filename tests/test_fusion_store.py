@@ -197,17 +197,22 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
         resumed.update(batch, cov)
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
-    # a schema-1 store (no drift column) opens, upgraded; its tracks load without drift moments
-    old = tmp_path / "v1.sqlite"
-    with TreeStore(old) as store:
-        store.save_all(first)
-    with sqlite3.connect(old) as con:
-        con.execute("ALTER TABLE tracks DROP COLUMN drift")
-        con.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
-    with TreeStore(old) as store:
-        upgraded = store.load()
-        assert [t.track_id for t in upgraded.tracks()] == [t.track_id for t in first.tracks()]
-        assert all(t.drift is None for t in upgraded.tracks())
-        store.save_all(upgraded)
-    with sqlite3.connect(old) as con:
-        assert con.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone() == ("2",)
+    # a schema-1 store (no drift column) and a schema-2 one (no heading sums) open, upgraded;
+    # their tracks load without what they lacked
+    for version, dropped in (("1", ("drift", "heading")), ("2", ("heading",))):
+        old = tmp_path / f"v{version}.sqlite"
+        with TreeStore(old) as store:
+            store.save_all(first)
+        with sqlite3.connect(old) as con:
+            for column in dropped:
+                con.execute(f"ALTER TABLE tracks DROP COLUMN {column}")
+            con.execute(f"UPDATE meta SET value = '{version}' WHERE key = 'schema_version'")
+        with TreeStore(old) as store:
+            upgraded = store.load()
+            assert [t.track_id for t in upgraded.tracks()] == [t.track_id for t in first.tracks()]
+            assert all(t.heading is None for t in upgraded.tracks())
+            assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
+            store.save_all(upgraded)
+        with sqlite3.connect(old) as con:
+            assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
+                               ).fetchone() == ("3",)

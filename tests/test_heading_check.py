@@ -11,8 +11,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from edge.fusion.heading_check import HeadingCheck, heading_report
+from edge.fusion.config import FusionConfig
+from edge.fusion.heading_check import (
+    SIGMA_FLOOR_DEG,
+    HeadingEstimate,
+    HeadingSums,
+    estimate_heading,
+    heading_of,
+    heading_report,
+)
+from edge.fusion.store import TreeStore
 from edge.fusion.synthetic import T0_NS, observation
+from edge.fusion.treemap import TreeMap
+from edge.outputs.evaluate import Evaluation, evaluate, read_truth
+from edge.pipeline.config import EdgeConfig
 from edge.pipeline.run import rig_of, run_replay
 from edge.sim.run import SimConfig, simulate
 
@@ -20,82 +32,125 @@ NS = 1_000_000_000
 SPEED_MPS = 1.0
 
 
-def _drive_by(check: HeadingCheck, heading_bias_deg: float, rng: np.random.Generator, *,
-              trees: int = 12, sigma_m: float = 0.02, split_at: int | None = None,
-              common_m: float = 0.0) -> None:
+def _drive_by(heading_bias_deg: float, rng: np.random.Generator, *, trees: int = 12,
+              sigma_m: float = 0.02, common_m: float = 0.0, first_tree: int = 0,
+              ) -> list[list[tuple]]:
     """Trees 3-9 m left and right of a lane along +E, each read every 0.5 s while it is within
-    10 m, every reading turned by the heading bias about the antenna (on the lane, at E = v t)
-    and given noise; ``common_m``: a position error common to a tree's readings (a GNSS bias,
-    a stem shape), which the check must not take for a turn. With ``split_at``, each tree's
-    readings from that one on go to a second track, merged into the first at the end."""
+    10 m: per tree, its (reading, antenna (E, N) m) in time order. Every reading is turned by
+    the heading bias about the antenna (on the lane, at E = v t) and given noise; ``common_m``:
+    a position error common to a tree's readings (a GNSS bias, a stem shape), which the check
+    must not take for a turn."""
     yaw = -math.radians(heading_bias_deg)  # the yaw error of a heading read too high
     turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-    for k in range(trees):
+    out = []
+    for k in range(first_tree, first_tree + trees):
         tree = np.array([4.0 + 5.0 * k, (3.0 + 0.5 * k) * (-1) ** k])
         offset = rng.normal(0.0, common_m, 2)
-        readings = 0
+        readings = []
         for t in np.arange(0.0, 80.0, 0.5):
             antenna = np.array([SPEED_MPS * t, 0.0])
             if np.hypot(*(tree - antenna)) > 10.0:
                 continue
             seen = antenna + turn @ (tree - antenna) + offset + rng.normal(0.0, sigma_m, 2)
-            obs = observation(T0_NS + int(t * NS), seen[0], seen[1], 30.0,
-                              sigma_pos_random_m=sigma_m)
-            second = split_at is not None and readings >= split_at
-            check.add(obs, 1000 + k if second else k, antenna)
-            readings += 1
-        if split_at is not None:
-            check.merged(k, 1000 + k)
+            readings.append((observation(T0_NS + int(t * NS), seen[0], seen[1], 30.0,
+                                         sigma_pos_random_m=sigma_m), antenna))
+        out.append(readings)
+    return out
+
+
+def _sums(readings: list[tuple]) -> HeadingSums:
+    sums = HeadingSums.first(*readings[0])
+    for obs, antenna in readings[1:]:
+        sums.add(obs, antenna)
+    return sums
 
 
 @pytest.mark.parametrize("bias_deg", [0.0, 0.6, -1.5])
 def test_the_check_reads_back_the_heading_bias_that_turned_the_readings(bias_deg) -> None:
-    rng = np.random.default_rng(7)
-    check = HeadingCheck()
-    _drive_by(check, bias_deg, rng, common_m=0.05)
-    est = check.estimate(list(range(12)))
+    trees = _drive_by(bias_deg, np.random.default_rng(7), common_m=0.05)
+    est = estimate_heading([_sums(r) for r in trees])
     assert est is not None and est.trees == 12
     assert abs(est.bias_deg - bias_deg) < 3 * est.sigma_deg
-    assert est.sigma_deg < 0.1  # 12 trees, 2 cm readings
-    assert est.sigma_deg >= HeadingCheck.SIGMA_FLOOR_DEG
+    assert SIGMA_FLOOR_DEG <= est.sigma_deg < 0.05  # 12 trees, 2 cm readings
 
 
 def test_a_tree_split_into_two_tracks_and_merged_counts_as_one() -> None:
-    whole, split = HeadingCheck(), HeadingCheck()
-    _drive_by(whole, 0.8, np.random.default_rng(3))
-    _drive_by(split, 0.8, np.random.default_rng(3), split_at=10)
-    a, b = whole.estimate(list(range(12))), split.estimate(list(range(12)))
+    trees = _drive_by(0.8, np.random.default_rng(3))
+    whole = [_sums(r) for r in trees]
+    split = []
+    for r in trees:
+        first, second = _sums(r[:10]), _sums(r[10:])
+        first.merge(second)
+        split.append(first)
+    a, b = estimate_heading(whole), estimate_heading(split)
     assert a is not None and b is not None
     assert b.observations == a.observations and b.trees == a.trees
     assert b.bias_deg == pytest.approx(a.bias_deg, abs=1e-9)
+    assert split[0].mean_turn() == pytest.approx(whole[0].mean_turn(), abs=1e-9)
 
 
 def test_a_tree_that_disagrees_with_the_others_is_left_out() -> None:
-    check = HeadingCheck()
-    _drive_by(check, 0.5, np.random.default_rng(5))
+    trees = [_sums(r) for r in _drive_by(0.5, np.random.default_rng(5))]
     # a bush read as a stem: its readings swing across the line of sight as a 10 deg turn would
-    _drive_by(bush := HeadingCheck(), 10.0, np.random.default_rng(6), trees=1)
-    check._trees[99] = bush._trees[0]
-    est = check.estimate([*range(12), 99])
+    bush = _sums(_drive_by(10.0, np.random.default_rng(6), trees=1)[0])
+    est = estimate_heading([*trees, bush])
     assert est is not None and est.trees == 12
     assert abs(est.bias_deg - 0.5) < 3 * est.sigma_deg
 
 
 def test_with_too_few_trees_there_is_no_estimate_and_the_report_says_why() -> None:
-    check = HeadingCheck()
-    _drive_by(check, 1.0, np.random.default_rng(1), trees=2)
-    assert check.estimate([0, 1]) is None
-    report = heading_report(None, 0.2, 0.0)
+    assert estimate_heading([_sums(r) for r in _drive_by(1.0, np.random.default_rng(1),
+                                                          trees=2)]) is None
+    report = heading_report(None, 0.2, 0.0, False)
     assert report["heading_bias_deg"] is None and "too few trees" in str(report["reason"])
 
 
-def test_only_a_bias_beyond_three_sigma_and_twice_the_stated_sigma_is_significant(caplog) -> None:
-    from edge.fusion.heading_check import HeadingEstimate
+def _map_of(trees: list[list[tuple]], **kw) -> TreeMap:
+    """The readings fed to a tree map scan by scan (0.5 s apart), each with its antenna."""
+    tree_map = TreeMap(**kw)
+    scans: dict[int, list[tuple]] = {}
+    for readings in trees:
+        for obs, antenna in readings:
+            scans.setdefault(obs.t_ns, []).append((obs, antenna))
+    for t in sorted(scans):
+        tree_map.update([o for o, _ in scans[t]], None, scans[t][0][1])
+    return tree_map
 
-    assert not heading_report(HeadingEstimate(0.35, 0.02, 10, 400), 0.2, 0.0)["significant"]
-    assert not heading_report(HeadingEstimate(0.5, 0.2, 10, 400), 0.2, 0.0)["significant"]
+
+def test_the_map_takes_a_bias_its_heading_sigma_does_not_cover_off_its_trees(tmp_path) -> None:
+    true = [np.array([4.0 + 5.0 * k, (3.0 + 0.5 * k) * (-1) ** k]) for k in range(12)]
+    biased = _map_of(_drive_by(0.8, np.random.default_rng(11)))
+    est = heading_of(biased.reported())
+    assert est is not None and abs(est.bias_deg - 0.8) < 3 * est.sigma_deg
+    assert biased.heading_correction() == est  # 0.8 deg: beyond 3 sigma and 1.96 x 0.2 deg
+
+    def errors(tree_map: TreeMap) -> np.ndarray:
+        trees = tree_map.trees()
+        assert len(trees) == 12
+        return np.array([np.hypot(t.east_m - p[0], t.north_m - p[1])
+                         for t, p in zip(trees, true, strict=True)])
+
+    corrected = errors(biased)
+    left = errors(_map_of(_drive_by(0.8, np.random.default_rng(11)),
+                          config=FusionConfig(heading_correction=False)))
+    assert np.sqrt(np.mean(left**2)) > 0.08  # 0.8 deg at 3-10 m
+    assert np.sqrt(np.mean(corrected**2)) < 0.02
+    # the sums survive the store, so a restored map takes off the same
+    with TreeStore(tmp_path / "map.sqlite") as store:
+        store.save_all(biased)
+        restored = store.load()
+    assert [t.east_m for t in restored.trees()] == [t.east_m for t in biased.trees()]
+    # within what the stated sigma covers, the trees are left as they are
+    biased.heading_sigma_deg = 0.5
+    assert biased.heading_correction() is None
+
+
+def test_only_a_bias_beyond_three_sigma_and_twice_the_stated_sigma_is_significant(caplog) -> None:
+    assert not heading_report(HeadingEstimate(0.35, 0.02, 10, 400), 0.2, 0.0,
+                              False)["significant"]
+    assert not heading_report(HeadingEstimate(0.5, 0.2, 10, 400), 0.2, 0.0, False)["significant"]
     assert not caplog.records
-    report = heading_report(HeadingEstimate(0.5, 0.02, 10, 400), 0.2, 0.1)
+    report = heading_report(HeadingEstimate(0.5, 0.02, 10, 400), 0.2, 0.1, True)
     assert report["significant"]
     assert "heading_offset_deg = 0.60" in caplog.records[-1].getMessage()
 
@@ -107,18 +162,33 @@ def biased_drive(tmp_path_factory) -> Path:
                                    heading_bias_deg=0.6)).recording
 
 
-def test_a_replay_reports_the_drives_heading_bias_and_the_offset_that_removes_it(
+def _positions(outcome, recording: Path, **kw) -> Evaluation:
+    return evaluate(outcome.rows, read_truth(recording.parent / "truth.csv"), range_m=15.0, **kw)
+
+
+def test_a_replay_takes_the_drives_heading_bias_off_and_reports_the_offset_that_removes_it(
         biased_drive, tmp_path) -> None:
-    first = run_replay(biased_drive, tmp_path / "first", progress=False).report["heading_check"]
-    assert first["significant"] and first["trees"] >= 3
-    assert abs(first["heading_bias_deg"] - 0.6) < 0.1  # the simulator's stems: within 0.1 deg
+    first = run_replay(biased_drive, tmp_path / "first", progress=False)
+    check = first.report["heading_check"]
+    assert check["significant"] and check["applied"] and check["trees"] >= 3
+    assert abs(check["heading_bias_deg"] - 0.6) < 0.1  # the simulator's stems: within 0.1 deg
+    saved = json.loads((tmp_path / "first" / "report.json").read_text())["heading_check"]
+    assert saved == check
+    off = EdgeConfig(fusion=FusionConfig(heading_correction=False))
+    left = run_replay(biased_drive, tmp_path / "left", config=off, progress=False)
+    assert not left.report["heading_check"]["applied"]
+    # the bias taken off: the trees within 15 m where they are, their ellipses honest again
+    taken, kept = _positions(first, biased_drive), _positions(left, biased_drive)
+    assert taken.n_matched == kept.n_matched >= 8
+    assert kept.position_rmse_m > 0.06 and kept.position_coverage_95 < 0.85
+    assert taken.position_rmse_m < 0.04 and taken.position_coverage_95 >= 0.9
+    # the rig offset the report names removes it at the source: nothing left to take off
     rig = rig_of(biased_drive)
     assert rig.gnss is not None
-    calibrated = replace(rig, gnss=replace(rig.gnss,
-                                           heading_offset_deg=first["heading_bias_deg"]))
+    calibrated = replace(rig, gnss=replace(rig.gnss, heading_offset_deg=check["heading_bias_deg"]))
     second = run_replay(biased_drive, tmp_path / "second", rig=calibrated, progress=False)
-    check = second.report["heading_check"]
-    assert not check["significant"] and abs(check["heading_bias_deg"]) < 0.1
-    assert check["configured_heading_offset_deg"] == first["heading_bias_deg"]
-    saved = json.loads((tmp_path / "second" / "report.json").read_text())["heading_check"]
-    assert saved == check
+    after = second.report["heading_check"]
+    assert not after["significant"] and not after["applied"]
+    assert abs(after["heading_bias_deg"]) < 0.1
+    assert after["configured_heading_offset_deg"] == check["heading_bias_deg"]
+    assert _positions(second, biased_drive).position_rmse_m < 0.04

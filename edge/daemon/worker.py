@@ -137,7 +137,7 @@ class PipelineWorker:
         cursor = self._store.cursor
         if self.resume and cursor:
             state = json.loads(cursor)
-            p.tree_map = self._store.load(p.config.fusion)
+            p.resume(self._store.load(p.config.fusion), 0)
             origin = state.get("site_origin")
             if origin is not None and p.gnss.site is None:
                 from edge.pose import SiteFrame

@@ -53,6 +53,9 @@ class FusionConfig:
         edge.fusion.overlap.drift_offset_covariance): partial arcs of a thick stem put on its
         rim by the drift of their few scans. Without drift (RTK fixed: tau infinite) only the
         random errors are left, and the rule is the plain inside rule within a few mm.
+    heading_correction: take the heading bias the trees' readings show off the reported trees
+        where it is beyond what the rig's heading sigma covers (edge.fusion.heading_check;
+        report.json ``heading_check`` gives it either way).
     """
 
     gate_probability: float = 0.9999
@@ -67,6 +70,7 @@ class FusionConfig:
     unit_id: str = "local"
     correlated_gate: bool = True
     shadow_overlap: bool = True
+    heading_correction: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

@@ -27,12 +27,16 @@ from edge.errors import InputError
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments
 from edge.fusion.estimate import TrackStatus
+from edge.fusion.heading_check import HeadingSums
 from edge.fusion.track import Track
 from edge.fusion.treemap import TreeMap
 
-SCHEMA_VERSION = "2"
-#: older schemas this edge upgrades in place (1: no drift moments; they load as None)
-_UPGRADES = {"1": "ALTER TABLE tracks ADD COLUMN drift BLOB"}
+SCHEMA_VERSION = "3"
+#: older schemas this edge upgrades in place (1: no drift moments, 2: no heading sums; what is
+#: missing loads as None)
+_ADD_DRIFT, _ADD_HEADING = ("ALTER TABLE tracks ADD COLUMN drift BLOB",
+                            "ALTER TABLE tracks ADD COLUMN heading BLOB")
+_UPGRADES = {"1": (_ADD_DRIFT, _ADD_HEADING), "2": (_ADD_HEADING,)}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -53,16 +57,17 @@ CREATE TABLE IF NOT EXISTS tracks (
     dbh_sigmas BLOB NOT NULL,
     based_on TEXT NOT NULL,
     units TEXT NOT NULL,
-    drift BLOB
+    drift BLOB,
+    heading BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
 
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
-    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift"
+    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading"
 )
-_N_COLUMNS = 17
+_N_COLUMNS = 18
 
 
 class StoreError(InputError):
@@ -93,6 +98,7 @@ def _row(track: Track) -> tuple:
         json.dumps(list(track.based_on)),
         json.dumps(list(track.units)),
         None if track.drift is None else _drift_bytes(track.drift),
+        None if track.heading is None else _f64(track.heading.to_array()),
     )
 
 
@@ -142,6 +148,7 @@ def _track(row: tuple) -> Track:
         based,
         units,
         drift,
+        heading,
     ) = row
     return Track(
         int(tid),
@@ -161,6 +168,8 @@ def _track(row: tuple) -> Track:
         based_on=tuple(json.loads(based)),
         units=tuple(json.loads(units)),
         drift=_drift(drift),
+        heading=None if heading is None else HeadingSums.from_array(
+            np.frombuffer(heading, dtype="<f8")),
     )
 
 
@@ -182,7 +191,8 @@ class TreeStore:
             self._db.executescript(_SCHEMA)
             version = self._meta().get("schema_version")
             if version in _UPGRADES:
-                self._db.execute(_UPGRADES[version])
+                for statement in _UPGRADES[version]:
+                    self._db.execute(statement)
                 self._db.execute(
                     "UPDATE meta SET value = ? WHERE key = 'schema_version'", (SCHEMA_VERSION,)
                 )

@@ -42,6 +42,7 @@ from filterpy.kalman import KalmanFilter
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.estimate import TrackStatus, TreeEstimate
+from edge.fusion.heading_check import HeadingEstimate, HeadingSums
 from edge.fusion.observation import (
     observation_vector,
     psd_clip,
@@ -88,6 +89,7 @@ class Track:
         based_on: tuple[str, ...],
         units: tuple[str, ...],
         drift: DriftMoments | None = None,
+        heading: HeadingSums | None = None,
     ) -> None:
         self.track_id = track_id
         self.kf = KalmanFilter(dim_x=3, dim_z=3)
@@ -110,6 +112,8 @@ class Track:
         self.units = units
         #: moments for the GNSS drift model (None: no GNSS-bias covariance was given)
         self.drift = drift
+        #: the heading check's sums of its readings (None: no antenna position was given)
+        self.heading = heading
         #: ((n_obs, tau), K) of the last gnss_average_factor call (derived, never stored)
         self._k_cache: tuple[tuple[int, float], float] | None = None
 
@@ -120,11 +124,13 @@ class Track:
         obs: StemObservation,
         config: FusionConfig,
         gnss_bias_cov_en: np.ndarray | None = None,
+        antenna_en: np.ndarray | None = None,
     ) -> Track:
         """A new track from its first observation (tentative unless confirm_hits <= 1).
 
         gnss_bias_cov_en: the (2, 2) GNSS-bias covariance (m^2) at the observation's time (the
-        part of its systematic position covariance that drifts), or None when unknown."""
+        part of its systematic position covariance that drifts), or None when unknown;
+        antenna_en: the GNSS antenna's (E, N) m then, for the heading check (None: unknown)."""
         r = random_covariance(obs)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
@@ -150,6 +156,7 @@ class Track:
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
             drift=drift,
+            heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en),
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -239,10 +246,12 @@ class Track:
         obs: StemObservation,
         config: FusionConfig,
         gnss_bias_cov_en: np.ndarray | None = None,
+        antenna_en: np.ndarray | None = None,
     ) -> None:
         """Fold in one associated observation: predict to its time, update with its random part,
-        add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en: see
-        :meth:`start`; a track started without it keeps no drift moments)."""
+        add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en,
+        antenna_en: see :meth:`start`; a track started without a GNSS-bias covariance keeps no
+        drift moments)."""
         self.kf.predict(Q=self.process_noise(obs.t_ns, config))
         r = random_covariance(obs)
         self.kf.update(observation_vector(obs), R=r)
@@ -258,6 +267,11 @@ class Track:
             else:
                 self.drift.add(observation_vector(obs), r[:2, :2],
                                np.asarray(gnss_bias_cov_en, float), s[:2, :2])
+        if antenna_en is not None:
+            if self.heading is None:
+                self.heading = HeadingSums.first(obs, antenna_en)
+            else:
+                self.heading.add(obs, antenna_en)
         self.n_obs += 1
         self.first_seen_ns = min(self.first_seen_ns, obs.t_ns)
         self.last_seen_ns = max(self.last_seen_ns, obs.t_ns)
@@ -286,6 +300,10 @@ class Track:
             self.drift.merge(other.drift)
         else:
             self.drift = None
+        if self.heading is None or other.heading is None:
+            self.heading = self.heading or other.heading
+        else:
+            self.heading.merge(other.heading)
         self.n_obs += other.n_obs
         self.first_seen_ns = min(self.first_seen_ns, other.first_seen_ns)
         self.last_seen_ns = max(self.last_seen_ns, other.last_seen_ns)
@@ -317,9 +335,12 @@ class Track:
             np.array(self._dbh_sigmas, dtype=np.float64),
         )
 
-    def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf) -> TreeEstimate:
+    def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
+                 heading: HeadingEstimate | None = None) -> TreeEstimate:
         """The reported tree: filter state with the systematic floor (:meth:`floor` at the map's
-        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
+        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance. ``heading``: a
+        heading bias to take off (edge.fusion.heading_check): the position moves back by what
+        the bias turned it by, and the bias's sigma enters the covariance.
 
         With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
@@ -328,6 +349,11 @@ class Track:
         p = self.kf.P
         s = self.floor(gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
+        east, north = float(x[0]), float(x[1])
+        if heading is not None and self.heading is not None and self.heading.n:
+            u = self.heading.mean_turn()
+            east, north = east - heading.yaw_rad * u[0], north - heading.yaw_rad * u[1]
+            cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
         cov = 0.5 * (cov + cov.T)
         dbh = float(x[2])
         dbh_var_random = float(p[2, 2])
@@ -337,8 +363,8 @@ class Track:
         cov.setflags(write=False)
         return TreeEstimate(
             tree_id=self.track_id,
-            east_m=float(x[0]),
-            north_m=float(x[1]),
+            east_m=east,
+            north_m=north,
             cov_en=cov,
             dbh_cm=dbh,
             sigma_dbh_cm=float(np.sqrt(dbh_var_random + s[2, 2])),

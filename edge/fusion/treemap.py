@@ -23,11 +23,12 @@ Per batch (one scan's observations):
    bad reading of the other (a partial arc or a branch at the stem: half the DBH at the same
    place) and is not reported (:meth:`TreeMap.shadowed`); with ``shadow_overlap`` also one whose
    centre lies on the other's rim within what the GNSS drift between their scans explains. Both
-   tracks are kept and keep growing, so the choice follows the evidence and no observation is
-   lost.
+   are kept and keep growing: the choice follows the evidence, no observation is lost.
 7. Output: the GNSS bias drifts (edge.fusion.drift): given each batch's GNSS-bias covariance,
    the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
    and each tree's floor keeps only the share of the bias its observation times do not average.
+8. Output: given each batch's antenna position, a heading bias read from the trees' readings
+   is taken off them where the rig's heading sigma does not cover it (edge.fusion.heading_check).
 
 Deterministic: a batch is sorted by (t_ns, east, north, dbh) before use, candidates are visited in
 id order, new ids come from a counter, no set or dict iteration order reaches the result.
@@ -50,6 +51,7 @@ from edge.fusion.config import FusionConfig
 from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
+from edge.fusion.heading_check import HeadingEstimate, heading_of, significant
 from edge.fusion.observation import (
     invalid_reason,
     observation_vector,
@@ -57,7 +59,6 @@ from edge.fusion.observation import (
     systematic_covariance,
 )
 from edge.fusion.overlap import shadow
-from edge.fusion.temporal import DbhSeries
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
 
@@ -82,9 +83,8 @@ class TreeMap:
         self.batches = 0
         self.clock_ns: int | None = None
         self.last_removed: list[int] = []
-        #: the last update's track per observation given (-1: skipped), and its merges (kept, gone)
-        self.last_assigned: list[int] = []
-        self.last_merged: list[tuple[int, int]] = []
+        #: the rig's heading sigma (deg; None: not stated), for :meth:`heading_correction`
+        self.heading_sigma_deg: float | None = 0.2
         #: observations skipped as unusable, by reason (see :func:`invalid_reason`)
         self.skipped: Counter[str] = Counter()
         self._dirty: set[int] = set()
@@ -135,13 +135,15 @@ class TreeMap:
         self,
         observations: Sequence[StemObservation],
         gnss_bias_cov_en: np.ndarray | None = None,
+        antenna_en: np.ndarray | None = None,
     ) -> list[int]:
         """Fold in one batch of observations; returns the sorted ids of confirmed trees whose
         estimate changed (``last_removed`` then lists confirmed trees merged away).
 
         gnss_bias_cov_en: the (2, 2) covariance (m^2) of the GNSS position bias common to the
         batch (one scan: one pose), the part of the observations' systematic position covariance
-        that drifts; None when unknown (the trees then keep the full floor).
+        that drifts; None when unknown (the trees then keep the full floor). antenna_en: the
+        GNSS antenna's (E, N) m at the batch's scan, for the heading check (None: unknown).
 
         An unusable observation (:func:`invalid_reason`) is skipped, counted in ``skipped`` and
         logged; the rest of the batch is fused."""
@@ -153,18 +155,17 @@ class TreeMap:
         touched: set[int] = set()
         removed_confirmed: set[int] = set()
         usable = []
-        self.last_assigned, self.last_merged = [-1] * len(observations), []
-        for k, obs in enumerate(observations):
+        for obs in observations:
             reason = invalid_reason(obs)
             if reason is None:
-                usable.append((k, obs))
+                usable.append(obs)
             else:
                 self.skipped[reason] += 1
                 log.warning("skipped an observation at t_ns=%d: %s", obs.t_ns, reason)
         if usable:
-            usable.sort(key=lambda ko: (ko[1].t_ns, ko[1].east_m, ko[1].north_m,
-                                        ko[1].dbh_cm, ko[1].n_points))
-            batch = [obs for _, obs in usable]
+            batch = sorted(
+                usable, key=lambda o: (o.t_ns, o.east_m, o.north_m, o.dbh_cm, o.n_points)
+            )
             now = max(o.t_ns for o in batch)
             self.clock_ns = now if self.clock_ns is None else max(self.clock_ns, now)
             tau = math.inf
@@ -177,16 +178,15 @@ class TreeMap:
                     track_id = self.next_id
                     self.next_id += 1
                     self._tracks[track_id] = Track.start(
-                        track_id, obs, self.config, gnss_bias_cov_en
+                        track_id, obs, self.config, gnss_bias_cov_en, antenna_en
                     )
                     if self._tracks[track_id].status is TrackStatus.TENTATIVE:
                         self._tentative.add(track_id)
                 else:
-                    self._tracks[track_id].update(obs, self.config, gnss_bias_cov_en)
+                    self._tracks[track_id].update(obs, self.config, gnss_bias_cov_en, antenna_en)
                 track = self._tracks[track_id]
                 self._grid.put(track_id, track.x[0], track.x[1])
                 touched.add(track_id)
-                self.last_assigned[usable[i][0]] = track_id
             removed_confirmed |= self._merge(sorted(touched), touched)
             for track_id in touched:
                 if self._tracks[track_id].status is TrackStatus.CONFIRMED:
@@ -300,7 +300,6 @@ class TreeMap:
                 if gone.status is TrackStatus.CONFIRMED:
                     removed.add(gone.track_id)
                 keep.absorb(gone, self.config)
-                self.last_merged.append((keep.track_id, gone.track_id))
                 self._remove(gone.track_id)
                 self._grid.put(keep.track_id, keep.x[0], keep.x[1])
                 touched.discard(gone.track_id)
@@ -380,18 +379,21 @@ class TreeMap:
             if t.status is TrackStatus.CONFIRMED and t.track_id not in hidden
         ]
 
-    def trees(self) -> list[TreeEstimate]:
-        """The reported trees (confirmed, not :meth:`shadowed`), in id order."""
-        tau = self.gnss_bias_tau_s()
-        return [t.estimate(self.config, tau) for t in self.reported()]
+    def heading_correction(self, reported: list[Track] | None = None) -> HeadingEstimate | None:
+        """The heading bias the :meth:`reported` trees show (edge.fusion.heading_check) where it
+        is beyond 3 sigma and 1.96 x :attr:`heading_sigma_deg`, else (or without
+        ``config.heading_correction``) None: what :meth:`trees` takes off."""
+        est = heading_of(self.reported() if reported is None else reported)
+        if not self.config.heading_correction or est is None:
+            return None
+        return est if significant(est, self.heading_sigma_deg) else None
 
-    def dbh_series(self) -> list[DbhSeries]:
-        """Each confirmed tree's DBH sequence with the default fusion's estimate (no truth)."""
-        out: list[DbhSeries] = []
-        for t in self.reported():
-            _, values, sigmas = t.dbh_sequence
-            out.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2])))
-        return out
+    def trees(self) -> list[TreeEstimate]:
+        """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
+        :meth:`heading_correction` taken off."""
+        tau, reported = self.gnss_bias_tau_s(), self.reported()
+        heading = self.heading_correction(reported)
+        return [t.estimate(self.config, tau, heading) for t in reported]
 
     def __len__(self) -> int:
         """The number of reported trees (as :meth:`trees` gives)."""

@@ -2,8 +2,8 @@
 tree's position and DBH variance (what the wire's sys_pos / sys_dbh carry).
 
 Only the tree map's public state is read (``reported()``, ``gnss_bias_tau_s()``,
-``Track.floor``, ``Track.estimate``), so a unit publishes exactly the trees and sigmas of its
-own inventory.
+``heading_correction()``, ``Track.floor``, ``Track.estimate``), so a unit publishes exactly the
+trees and sigmas of its own inventory.
 """
 
 from __future__ import annotations
@@ -30,9 +30,10 @@ def own_evidence(tree_map: TreeMap) -> Evidence:
     trees: list[TreeEstimate] = []
     sys_pos: list[float] = []
     sys_dbh: list[float] = []
-    tau = tree_map.gnss_bias_tau_s()
-    for track in tree_map.reported():
-        est = track.estimate(tree_map.config, tau)
+    tau, reported = tree_map.gnss_bias_tau_s(), tree_map.reported()
+    heading = tree_map.heading_correction(reported)
+    for track in reported:
+        est = track.estimate(tree_map.config, tau, heading)
         s = track.floor(tau)
         total_pos = float(np.trace(est.cov_en))
         total_dbh = est.sigma_dbh_cm**2

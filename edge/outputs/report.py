@@ -84,12 +84,11 @@ class ReportBuilder:
         evaluation's matches) for the filter comparison; ``extra`` is merged in at the top."""
         trees = treemap.trees()
         tentative = sum(1 for t in treemap.tracks() if t.status is TrackStatus.TENTATIVE)
-        series = [
-            DbhSeries(
-                s.tree_id, s.values_cm, s.sigmas_cm, s.fused_cm, (truth_dbh_cm or {}).get(s.tree_id)
-            )
-            for s in treemap.dbh_series()
-        ]
+        series = []  # each reported tree's DBH sequence with the fusion's estimate
+        for t in treemap.reported():
+            _, values, sigmas = t.dbh_sequence
+            series.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2]),
+                                    (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         report: dict[str, Any] = {

@@ -35,7 +35,7 @@ from drivers.messages import (
     XbusMessage,
 )
 from edge.errors import InputError
-from edge.fusion.heading_check import HeadingCheck, heading_report
+from edge.fusion.heading_check import heading_of, heading_report
 from edge.fusion.treemap import TreeMap
 from edge.measure.types import Rejection, StemObservation
 from edge.perception.detection import Detector
@@ -100,8 +100,7 @@ class Pipeline:
         self.gyro = GyroLog()  # yaw rates for the GNSS-IMU time alignment check
         self.lidar = LidarIntake(rig.lidar, self.track, self.ground, c.lidar)
         self.tree_map = TreeMap(c.fusion)
-        #: the heading checked against the trees' readings (edge.fusion.heading_check)
-        self.heading_check = HeadingCheck()
+        self.tree_map.heading_sigma_deg = None if rig.gnss is None else rig.gnss.heading_sigma_deg
         self.counters: Counter[str] = Counter()
         self.rejections: Counter[str] = Counter()
         self.observations: list[StemObservation] = []
@@ -213,15 +212,17 @@ class Pipeline:
     def heading_report(self) -> dict[str, object]:
         """report.json's ``heading_check``: the heading bias the reported trees show (see
         edge.fusion.heading_check), against the rig's heading sigma and offset."""
-        gnss = self.rig.gnss
-        ids = [t.track_id for t in self.tree_map.reported()]
-        return heading_report(self.heading_check.estimate(ids),
+        gnss, reported = self.rig.gnss, self.tree_map.reported()
+        return heading_report(heading_of(reported),
                               None if gnss is None else gnss.heading_sigma_deg,
-                              0.0 if gnss is None else gnss.heading_offset_deg)
+                              0.0 if gnss is None else gnss.heading_offset_deg,
+                              self.tree_map.heading_correction(reported) is not None)
 
     def resume(self, tree_map: TreeMap, windows: int) -> None:
         """Continue from a checkpoint: ``tree_map`` holds the first ``windows`` windows, which a
-        replay from the start passes over (neither measured nor fused again)."""
+        replay from the start passes over (neither measured nor fused again); the live
+        daemon's restored map passes over none. The map takes the rig's heading sigma."""
+        tree_map.heading_sigma_deg = self.tree_map.heading_sigma_deg
         self.tree_map = tree_map
         self.resume_windows = windows
 
@@ -322,22 +323,10 @@ class Pipeline:
         start = time.perf_counter()
         self.observations += found
         self.counters["observations"] += len(found)
-        self.tree_map.update(found, done.bias_cov)
-        self._check_heading(found)
+        # the antenna at the window's scan (its observations' t_ns), for the heading check
+        antenna = self.track.antenna_at(found[0].t_ns)[:2] if found else None
+        self.tree_map.update(found, done.bias_cov, antenna)
         self.timings["fusion"] += time.perf_counter() - start
-
-    def _check_heading(self, fused: list[StemObservation]) -> None:
-        """The readings just fused into the heading check, with their tracks and merges."""
-        check, tree_map = self.heading_check, self.tree_map
-        antenna: dict[int, np.ndarray] = {}
-        for obs, track_id in zip(fused, tree_map.last_assigned, strict=True):
-            if track_id >= 0:
-                if obs.t_ns not in antenna:
-                    antenna[obs.t_ns] = self.track.antenna_at(obs.t_ns)
-                check.add(obs, track_id, antenna[obs.t_ns])
-        for keep, gone in tree_map.last_merged:
-            check.merged(keep, gone)
-        check.prune(tree_map)
 
     def _camera_view(self, t_ns: int, calibration: CameraCalibration | None
                      ) -> CameraView | None:
