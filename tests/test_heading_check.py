@@ -105,44 +105,69 @@ def test_with_too_few_trees_there_is_no_estimate_and_the_report_says_why() -> No
     assert report["heading_bias_deg"] is None and "too few trees" in str(report["reason"])
 
 
-def _map_of(trees: list[list[tuple]], **kw) -> TreeMap:
-    """The readings fed to a tree map scan by scan (0.5 s apart), each with its antenna."""
-    tree_map = TreeMap(**kw)
+def _scans(trees: list[list[tuple]]) -> list[list[tuple]]:
+    """The readings regrouped into scans (one per reading time), each (reading, antenna)."""
     scans: dict[int, list[tuple]] = {}
     for readings in trees:
         for obs, antenna in readings:
             scans.setdefault(obs.t_ns, []).append((obs, antenna))
-    for t in sorted(scans):
-        tree_map.update([o for o, _ in scans[t]], None, scans[t][0][1])
+    return [scans[t] for t in sorted(scans)]
+
+
+def _feed(tree_map: TreeMap, scans: list[list[tuple]]) -> TreeMap:
+    for scan in scans:
+        tree_map.update([o for o, _ in scan], None, scan[0][1])
     return tree_map
 
 
+def _errors(tree_map: TreeMap, true: list[np.ndarray]) -> np.ndarray:
+    """Each reported tree's distance (m) to the nearest true stem."""
+    return np.array([min(np.hypot(t.east_m - p[0], t.north_m - p[1]) for p in true)
+                     for t in tree_map.trees()])
+
+
+TRUE = [np.array([4.0 + 5.0 * k, (3.0 + 0.5 * k) * (-1) ** k]) for k in range(12)]
+
+
 def test_the_map_takes_a_bias_its_heading_sigma_does_not_cover_off_its_trees(tmp_path) -> None:
-    true = [np.array([4.0 + 5.0 * k, (3.0 + 0.5 * k) * (-1) ** k]) for k in range(12)]
-    biased = _map_of(_drive_by(0.8, np.random.default_rng(11)))
+    scans = _scans(_drive_by(0.8, np.random.default_rng(11)))
+    biased = _feed(TreeMap(), scans)
     est = heading_of(biased.reported())
     assert est is not None and abs(est.bias_deg - 0.8) < 3 * est.sigma_deg
     assert biased.heading_correction() == est  # 0.8 deg: beyond 3 sigma and 1.96 x 0.2 deg
-
-    def errors(tree_map: TreeMap) -> np.ndarray:
-        trees = tree_map.trees()
-        assert len(trees) == 12
-        return np.array([np.hypot(t.east_m - p[0], t.north_m - p[1])
-                         for t, p in zip(trees, true, strict=True)])
-
-    corrected = errors(biased)
-    left = errors(_map_of(_drive_by(0.8, np.random.default_rng(11)),
-                          config=FusionConfig(heading_correction=False)))
-    assert np.sqrt(np.mean(left**2)) > 0.08  # 0.8 deg at 3-10 m
-    assert np.sqrt(np.mean(corrected**2)) < 0.02
-    # the sums survive the store, so a restored map takes off the same
-    with TreeStore(tmp_path / "map.sqlite") as store:
-        store.save_all(biased)
-        restored = store.load()
-    assert [t.east_m for t in restored.trees()] == [t.east_m for t in biased.trees()]
-    # within what the stated sigma covers, the trees are left as they are
+    left = _feed(TreeMap(FusionConfig(heading_correction=False)), scans)
+    assert len(biased.trees()) == len(left.trees()) == 12
+    assert np.sqrt(np.mean(_errors(left, TRUE) ** 2)) > 0.08  # 0.8 deg at 3-10 m
+    assert np.sqrt(np.mean(_errors(biased, TRUE) ** 2)) < 0.02
+    # within what the stated sigma covers, the trees are left as read (what the readings'
+    # corrections took off is put back)
     biased.heading_sigma_deg = 0.5
     assert biased.heading_correction() is None
+    np.testing.assert_allclose([(t.east_m, t.north_m) for t in biased.trees()],
+                               [(t.east_m, t.north_m) for t in left.trees()], rtol=0, atol=1e-9)
+
+
+def test_a_large_bias_is_taken_off_the_readings_before_they_are_associated(tmp_path) -> None:
+    scans = _scans(_drive_by(-2.0, np.random.default_rng(12)))
+    on = _feed(TreeMap(), scans)
+    off = _feed(TreeMap(FusionConfig(heading_correction=False)), scans)
+    # read back from the first ten trees and then taken off the readings: fewer trees split
+    # by readings that swing across the line of sight; every reported one where it stands
+    assert math.degrees(-on.heading_applied) == pytest.approx(-2.0, abs=0.1)
+    assert off.heading_applied == 0.0
+    assert len(on.trees()) < len(off.trees())
+    assert np.sqrt(np.mean(_errors(on, TRUE) ** 2)) < 0.02
+    # a map stored halfway goes on as the uninterrupted one: its readings' sums and the
+    # correction it applies are stored with it
+    half = len(scans) // 2
+    first = _feed(TreeMap(), scans[:half])
+    with TreeStore(tmp_path / "map.sqlite") as store:
+        store.save_all(first)
+        restored = store.load()
+    assert restored.heading_applied == first.heading_applied != 0.0
+    _feed(restored, scans[half:])
+    assert [(t.east_m, t.north_m, t.cov_en.tolist()) for t in restored.trees()] == [
+        (t.east_m, t.north_m, t.cov_en.tolist()) for t in on.trees()]
 
 
 def test_only_a_bias_beyond_three_sigma_and_twice_the_stated_sigma_is_significant(caplog) -> None:

@@ -285,11 +285,11 @@ class PipelineWorker:
             log.exception("mesh: publishing the summary failed; going on")
 
     def _tree_count(self) -> int:
-        """Reported trees (what inventory.csv lists), recounted at most every 5 s: building
-        every estimate costs O(trees)."""
+        """Reported trees (what inventory.csv lists), recounted at most every 5 s: the count
+        costs O(trees)."""
         now = time.monotonic()
         if now - self._trees_at >= 5.0 or self.finished.is_set() or self.drain_deadline:
-            self._trees = len(self.pipeline.tree_map.trees())
+            self._trees = len(self.pipeline.tree_map.reported())
             self._trees_at = now
         return self._trees
 

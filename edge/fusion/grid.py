@@ -43,3 +43,14 @@ class TrackGrid:
             for dy in (-1, 0, 1):
                 found.extend(self._cells.get((cx + dx, cy + dy), ()))
         return sorted(found)
+
+    def within(self, east_m: float, north_m: float, radius_m: float) -> list[int]:
+        """Ids in the cells that reach within ``radius_m`` of a point (a square of cells: a
+        superset of the tracks within it), sorted."""
+        cx, cy = self.cell(east_m, north_m)
+        k = math.ceil(radius_m / self.cell_m)
+        found: list[int] = []
+        for dx in range(-k, k + 1):
+            for dy in range(-k, k + 1):
+                found.extend(self._cells.get((cx + dx, cy + dy), ()))
+        return sorted(found)

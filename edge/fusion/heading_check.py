@@ -23,11 +23,13 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.stats import t as student_t
 
+from edge.fusion.estimate import TrackStatus
 from edge.measure.types import StemObservation
 
 if TYPE_CHECKING:
@@ -44,7 +46,9 @@ class HeadingSums:
     """One tree's share of the heading check: the normal-equation sums of its readings, with
     positions relative to its first reading ``ref`` (site EN m) and u = J (m - a). sw = sum W,
     swm = sum W m, swu = sum W u, uwu = sum u'W u, uwm = sum u'W m (W: the inverse of a
-    reading's random position covariance). Kept by the tree's track (edge.fusion.track)."""
+    reading's random position covariance), all of the readings as read, before a correction;
+    swtu = sum W theta_i u: what the corrections the readings were fused with (theta_i, see
+    :func:`corrected`) took off. Kept by the tree's track (edge.fusion.track)."""
 
     ref: np.ndarray
     n: int = 0
@@ -53,25 +57,27 @@ class HeadingSums:
     swu: np.ndarray = field(default_factory=lambda: np.zeros(2))
     uwu: float = 0.0
     uwm: float = 0.0
+    swtu: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
     @classmethod
-    def first(cls, obs: StemObservation, antenna_en: np.ndarray) -> HeadingSums:
-        sums = cls(np.array([obs.east_m, obs.north_m]))
-        sums.add(obs, antenna_en)
+    def first(cls, obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float = 0.0
+              ) -> HeadingSums:
+        sums = cls(_read(obs, antenna_en, yaw_rad)[0])
+        sums.add(obs, antenna_en, yaw_rad)
         return sums
 
-    def add(self, obs: StemObservation, antenna_en: np.ndarray) -> None:
-        """One reading, the antenna at (E, N) m when it was read (a reading whose random
-        covariance cannot be inverted is left out)."""
+    def add(self, obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float = 0.0) -> None:
+        """One reading as fused, the antenna at (E, N) m when it was read, ``yaw_rad`` the
+        correction it was fused with (:func:`corrected`; a reading whose random covariance
+        cannot be inverted is left out)."""
         try:
             w = np.linalg.inv(np.asarray(obs.cov_en_random, float))
         except np.linalg.LinAlgError:
             return
         if not np.isfinite(w).all():
             return
-        m = np.array([obs.east_m, obs.north_m])
+        m, u = _read(obs, antenna_en, yaw_rad)
         rel = m - self.ref
-        u = _TURN @ (m - np.asarray(antenna_en, float)[:2])
         wu = w @ u
         self.n += 1
         self.sw += w
@@ -79,6 +85,7 @@ class HeadingSums:
         self.swu += wu
         self.uwu += float(u @ wu)
         self.uwm += float(wu @ rel)
+        self.swtu += yaw_rad * wu
 
     def merge(self, other: HeadingSums) -> None:
         """``other``'s readings (another track of the same tree) added to these."""
@@ -89,6 +96,7 @@ class HeadingSums:
         self.swu += other.swu
         self.uwu += other.uwu
         self.uwm += other.uwm + float(other.swu @ shift)
+        self.swtu += other.swtu
 
     def normal(self) -> tuple[float, float]:
         """(A, b) of this tree, its position profiled out: its own estimate is b / A."""
@@ -104,17 +112,42 @@ class HeadingSums:
         tree's fused position by, theta times it."""
         return np.linalg.solve(self.sw, self.swu)
 
+    def taken_off(self, yaw_rad: float) -> np.ndarray:
+        """(2,) m to take off the fused position (a W-weighted mean of the readings as fused)
+        for a yaw error ``yaw_rad``: what it moved the readings by, less what their corrections
+        took off already."""
+        return np.linalg.solve(self.sw, yaw_rad * self.swu - self.swtu)
+
     def to_array(self) -> np.ndarray:
-        """Every field as 13 doubles (the store's blob)."""
+        """Every field as 15 doubles (the store's blob)."""
         return np.concatenate([self.ref, [float(self.n)], self.sw.ravel(), self.swm, self.swu,
-                               [self.uwu, self.uwm]])
+                               [self.uwu, self.uwm], self.swtu])
 
     @classmethod
     def from_array(cls, a: np.ndarray) -> HeadingSums:
-        if a.shape != (13,):
-            raise ValueError(f"heading sums need 13 values, got {a.size}")
+        if a.shape != (15,):
+            raise ValueError(f"heading sums need 15 values, got {a.size}")
         return cls(a[0:2].copy(), int(a[2]), a[3:7].reshape(2, 2).copy(), a[7:9].copy(),
-                   a[9:11].copy(), float(a[11]), float(a[12]))
+                   a[9:11].copy(), float(a[11]), float(a[12]), a[13:15].copy())
+
+
+def corrected(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float) -> StemObservation:
+    """``obs`` with a yaw error ``yaw_rad`` taken off its position, to first order:
+    m - yaw J (m - a), the antenna a at (E, N) m."""
+    m = np.array([obs.east_m, obs.north_m])
+    shift = yaw_rad * (_TURN @ (m - np.asarray(antenna_en, float)[:2]))
+    return replace(obs, east_m=float(m[0] - shift[0]), north_m=float(m[1] - shift[1]))
+
+
+def _read(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """The reading as read (before :func:`corrected` took ``yaw_rad`` off) and its u, (2,) m
+    each: m - a = (I + yaw J) (m' - a) / (1 + yaw^2) inverts m' - a = (I - yaw J) (m - a)."""
+    a = np.asarray(antenna_en, float)[:2]
+    d = np.array([obs.east_m, obs.north_m]) - a
+    if yaw_rad:
+        d = (d + yaw_rad * (_TURN @ d)) / (1.0 + yaw_rad * yaw_rad)
+    return a + d, _TURN @ d
 
 
 @dataclass(frozen=True)
@@ -143,6 +176,16 @@ MIN_TREES = 3
 SIGMA_FLOOR_DEG = 0.03
 #: a tree whose own estimate is this many (robust) sigmas off the median tree's is left out
 OUTLIER_SIGMAS = 4.0
+#: the correction readings are fused with (TreeMap.heading_applied) is read anew every this
+#: many batches, from the confirmed trees within this radius (m) of the antenna: the trees the
+#: vehicle has just passed, a bounded number however large the map
+REFRESH_BATCHES = 20
+REFRESH_RADIUS_M = 50.0
+#: how many sigmas that correction needs (see applied_yaw), and how many trees any correction
+#: needs (TreeMap.heading_correction too): under RTK float the drift of fewer can read as a
+#: bias of degrees
+APPLY_SIGMAS = 5.0
+APPLY_MIN_TREES = 10
 
 
 def estimate_heading(trees: list[HeadingSums]) -> HeadingEstimate | None:
@@ -161,8 +204,12 @@ def estimate_heading(trees: list[HeadingSums]) -> HeadingEstimate | None:
     if len(a) < MIN_TREES:
         return None
     theta = float(b.sum() / a.sum())
-    scatter = float(np.sum(a * (b / a - theta) ** 2) / (len(a) - 1))
-    sigma = math.hypot(math.degrees(math.sqrt(max(scatter, 1.0) / a.sum())), SIGMA_FLOOR_DEG)
+    k = len(a)
+    scatter = float(np.sum(a * (b / a - theta) ** 2) / (k - 1))
+    # the scatter of a few trees is itself uncertain: Student's t over the normal's 1.96
+    small = float(student_t.ppf(0.975, k - 1)) / 1.959964
+    sigma = math.hypot(small * math.degrees(math.sqrt(max(scatter, 1.0) / a.sum())),
+                       SIGMA_FLOOR_DEG)
     return HeadingEstimate(-math.degrees(theta), sigma, len(a), int(n.sum()))
 
 
@@ -171,13 +218,25 @@ def heading_of(tracks: Iterable[Track]) -> HeadingEstimate | None:
     return estimate_heading([t.heading for t in tracks if t.heading is not None])
 
 
-def significant(estimate: HeadingEstimate, stated_sigma_deg: float | None) -> bool:
-    """Whether the bias is both beyond 3 sigma and beyond 1.96 times the rig's stated heading
-    sigma: outside the 95 % range of the budget's heading term, so that the position sigmas
-    are too small across the line of sight."""
+def applied_yaw(tracks: Iterable[Track], stated_sigma_deg: float | None) -> float:
+    """The yaw error (rad) to take off the readings about to be fused: the bias the confirmed
+    ``tracks`` show where it is :func:`significant` at APPLY_SIGMAS from APPLY_MIN_TREES trees
+    at least, else 0: a higher bar than for the trees' output, where it can still be
+    undone."""
+    est = heading_of(t for t in tracks if t.status is TrackStatus.CONFIRMED)
+    found = est is not None and significant(est, stated_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
+    return est.yaw_rad if found and est is not None else 0.0
+
+
+def significant(estimate: HeadingEstimate, stated_sigma_deg: float | None,
+                sigmas: float = 3.0, min_trees: int = MIN_TREES) -> bool:
+    """Whether the bias, read from ``min_trees`` trees at least, is both beyond ``sigmas``
+    sigma and beyond 1.96 times the rig's stated heading sigma: outside the 95 % range of the
+    budget's heading term, so that the position sigmas are too small across the line of
+    sight."""
     bias = abs(estimate.bias_deg)
-    return bias > 3 * estimate.sigma_deg and (stated_sigma_deg is None
-                                              or bias > 1.96 * stated_sigma_deg)
+    return (estimate.trees >= min_trees and bias > sigmas * estimate.sigma_deg
+            and (stated_sigma_deg is None or bias > 1.96 * stated_sigma_deg))
 
 
 def heading_report(estimate: HeadingEstimate | None, stated_sigma_deg: float | None,

@@ -4,6 +4,7 @@ between their observation times explain (``[fusion] shadow_overlap``)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -59,3 +60,19 @@ def shadow(a: Track, b: Track, tau_s: float, d2: float, rim: bool) -> int | None
     if inside or (rim and on_rim(weaker, stronger, distance, tau_s, d2)):
         return weaker.track_id
     return None
+
+
+def shadowed_ids(confirmed: dict[int, Track], near: Callable[[float, float], list[int]],
+                 gnss_tau_s: float, overlap_d2: float, rim: bool) -> list[int]:
+    """The ids of the ``confirmed`` tracks (by id) that :func:`shadow` hides, each pair visited
+    once in id order (``near``: the ids within reach of a position), sorted."""
+    out: set[int] = set()
+    for track_id in sorted(confirmed):
+        a = confirmed[track_id]
+        for other_id in near(a.x[0], a.x[1]):
+            b = confirmed.get(other_id)
+            if b is not None and other_id > track_id:
+                hidden = shadow(a, b, gnss_tau_s, overlap_d2, rim)
+                if hidden is not None:
+                    out.add(hidden)
+    return sorted(out)

@@ -225,6 +225,7 @@ class TreeStore:
             next_id=int(meta.get("next_id", "1")),
             batches=int(meta.get("batches", "0")),
             clock_ns=int(clock) if clock not in (None, "") else None,
+            heading_applied=float(meta.get("heading_applied", "0.0")),
         )
         return treemap
 
@@ -283,6 +284,7 @@ class TreeStore:
             "next_id": str(treemap.next_id),
             "batches": str(treemap.batches),
             "clock_ns": "" if treemap.clock_ns is None else str(treemap.clock_ns),
+            "heading_applied": repr(treemap.heading_applied),
             "config": json.dumps(asdict(treemap.config), sort_keys=True),
         }
         if cursor is not None:

@@ -125,12 +125,15 @@ class Track:
         config: FusionConfig,
         gnss_bias_cov_en: np.ndarray | None = None,
         antenna_en: np.ndarray | None = None,
+        yaw_rad: float = 0.0,
     ) -> Track:
         """A new track from its first observation (tentative unless confirm_hits <= 1).
 
         gnss_bias_cov_en: the (2, 2) GNSS-bias covariance (m^2) at the observation's time (the
         part of its systematic position covariance that drifts), or None when unknown;
-        antenna_en: the GNSS antenna's (E, N) m then, for the heading check (None: unknown)."""
+        antenna_en: the GNSS antenna's (E, N) m then, for the heading check (None: unknown);
+        yaw_rad: the heading correction the observation comes with (edge.fusion.heading_check
+        ``corrected``)."""
         r = random_covariance(obs)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
@@ -156,7 +159,7 @@ class Track:
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
             drift=drift,
-            heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en),
+            heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en, yaw_rad),
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -247,11 +250,12 @@ class Track:
         config: FusionConfig,
         gnss_bias_cov_en: np.ndarray | None = None,
         antenna_en: np.ndarray | None = None,
+        yaw_rad: float = 0.0,
     ) -> None:
         """Fold in one associated observation: predict to its time, update with its random part,
         add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en,
-        antenna_en: see :meth:`start`; a track started without a GNSS-bias covariance keeps no
-        drift moments)."""
+        antenna_en, yaw_rad: see :meth:`start`; a track started without a GNSS-bias covariance
+        keeps no drift moments)."""
         self.kf.predict(Q=self.process_noise(obs.t_ns, config))
         r = random_covariance(obs)
         self.kf.update(observation_vector(obs), R=r)
@@ -269,9 +273,9 @@ class Track:
                                np.asarray(gnss_bias_cov_en, float), s[:2, :2])
         if antenna_en is not None:
             if self.heading is None:
-                self.heading = HeadingSums.first(obs, antenna_en)
+                self.heading = HeadingSums.first(obs, antenna_en, yaw_rad)
             else:
-                self.heading.add(obs, antenna_en)
+                self.heading.add(obs, antenna_en, yaw_rad)
         self.n_obs += 1
         self.first_seen_ns = min(self.first_seen_ns, obs.t_ns)
         self.last_seen_ns = max(self.last_seen_ns, obs.t_ns)
@@ -338,9 +342,10 @@ class Track:
     def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
                  heading: HeadingEstimate | None = None) -> TreeEstimate:
         """The reported tree: filter state with the systematic floor (:meth:`floor` at the map's
-        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance. ``heading``: a
-        heading bias to take off (edge.fusion.heading_check): the position moves back by what
-        the bias turned it by, and the bias's sigma enters the covariance.
+        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance. ``heading``: the
+        heading bias to take off (edge.fusion.heading_check; None: none): the position moves by
+        what the bias turned it by less what its readings' corrections took off already (so
+        with None those are undone), and the bias's sigma enters the covariance.
 
         With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
@@ -350,10 +355,12 @@ class Track:
         s = self.floor(gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
-        if heading is not None and self.heading is not None and self.heading.n:
-            u = self.heading.mean_turn()
-            east, north = east - heading.yaw_rad * u[0], north - heading.yaw_rad * u[1]
-            cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
+        if self.heading is not None and self.heading.n:
+            off = self.heading.taken_off(0.0 if heading is None else heading.yaw_rad)
+            east, north = east - off[0], north - off[1]
+            if heading is not None:
+                u = self.heading.mean_turn()
+                cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
         cov = 0.5 * (cov + cov.T)
         dbh = float(x[2])
         dbh_var_random = float(p[2, 2])

@@ -51,14 +51,23 @@ from edge.fusion.config import FusionConfig
 from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
-from edge.fusion.heading_check import HeadingEstimate, heading_of, significant
+from edge.fusion.heading_check import (
+    APPLY_MIN_TREES,
+    REFRESH_BATCHES,
+    REFRESH_RADIUS_M,
+    HeadingEstimate,
+    applied_yaw,
+    corrected,
+    heading_of,
+    significant,
+)
 from edge.fusion.observation import (
     invalid_reason,
     observation_vector,
     random_covariance,
     systematic_covariance,
 )
-from edge.fusion.overlap import shadow
+from edge.fusion.overlap import shadowed_ids
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
 
@@ -85,6 +94,8 @@ class TreeMap:
         self.last_removed: list[int] = []
         #: the rig's heading sigma (deg; None: not stated), for :meth:`heading_correction`
         self.heading_sigma_deg: float | None = 0.2
+        #: the yaw error (rad) taken off each batch's readings before they are fused (state)
+        self.heading_applied = 0.0
         #: observations skipped as unusable, by reason (see :func:`invalid_reason`)
         self.skipped: Counter[str] = Counter()
         self._dirty: set[int] = set()
@@ -103,9 +114,8 @@ class TreeMap:
         """The track with this id (KeyError if there is none)."""
         return self._tracks[track_id]
 
-    def restore(
-        self, tracks: Iterable[Track], *, next_id: int, batches: int, clock_ns: int | None
-    ) -> None:
+    def restore(self, tracks: Iterable[Track], *, next_id: int, batches: int,
+                clock_ns: int | None, heading_applied: float = 0.0) -> None:
         """Replace the state with stored tracks and counters."""
         self._tracks = {}
         self._tentative = set()
@@ -116,9 +126,8 @@ class TreeMap:
             self._grid.put(track.track_id, track.x[0], track.x[1])
             if track.status is TrackStatus.TENTATIVE:
                 self._tentative.add(track.track_id)
-        self.next_id = next_id
-        self.batches = batches
-        self.clock_ns = clock_ns
+        self.next_id, self.batches, self.clock_ns = next_id, batches, clock_ns
+        self.heading_applied = heading_applied
         self._dirty.clear()
         self._removed.clear()
 
@@ -147,6 +156,9 @@ class TreeMap:
 
         An unusable observation (:func:`invalid_reason`) is skipped, counted in ``skipped`` and
         logged; the rest of the batch is fused."""
+        yaw = self._heading_yaw(antenna_en)
+        if yaw:
+            observations = [corrected(o, antenna_en, yaw) for o in observations]
         if gnss_bias_cov_en is not None:
             gnss_bias_cov_en = np.asarray(gnss_bias_cov_en, dtype=np.float64).reshape(2, 2)
             if not np.isfinite(gnss_bias_cov_en).all():
@@ -178,12 +190,13 @@ class TreeMap:
                     track_id = self.next_id
                     self.next_id += 1
                     self._tracks[track_id] = Track.start(
-                        track_id, obs, self.config, gnss_bias_cov_en, antenna_en
+                        track_id, obs, self.config, gnss_bias_cov_en, antenna_en, yaw
                     )
                     if self._tracks[track_id].status is TrackStatus.TENTATIVE:
                         self._tentative.add(track_id)
                 else:
-                    self._tracks[track_id].update(obs, self.config, gnss_bias_cov_en, antenna_en)
+                    self._tracks[track_id].update(obs, self.config, gnss_bias_cov_en, antenna_en,
+                                                  yaw)
                 track = self._tracks[track_id]
                 self._grid.put(track_id, track.x[0], track.x[1])
                 touched.add(track_id)
@@ -197,6 +210,18 @@ class TreeMap:
         self.last_removed = sorted(removed_confirmed)
         return sorted(i for i in touched
                       if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED)
+
+    def _heading_yaw(self, antenna_en: np.ndarray | None) -> float:
+        """The correction this batch's readings are fused with (0 without an antenna): the
+        :attr:`heading_applied` yaw, read anew every REFRESH_BATCHES batches from the trees
+        near the antenna (edge.fusion.heading_check.applied_yaw)."""
+        if antenna_en is None or not self.config.heading_correction:
+            return 0.0
+        if self.batches % REFRESH_BATCHES == 0:
+            near = self._grid.within(float(antenna_en[0]), float(antenna_en[1]), REFRESH_RADIUS_M)
+            self.heading_applied = applied_yaw([self._tracks[i] for i in near],
+                                               self.heading_sigma_deg)
+        return self.heading_applied
 
     def _associate(
         self,
@@ -355,38 +380,25 @@ class TreeMap:
         scans whose GNSS error the stem's average over its pass does not share. A small stem
         touching a thick one, seen in the same scans, shares their GNSS error and stays a
         tree."""
-        confirmed = {
-            t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED
-        }
+        confirmed = {t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED}
         tau = self.gnss_bias_tau_s() if self.config.shadow_overlap else math.inf
-        out: set[int] = set()
-        for track_id in sorted(confirmed):
-            a = confirmed[track_id]
-            for other_id in self._grid.near(a.x[0], a.x[1]):
-                b = confirmed.get(other_id)
-                if b is not None and other_id > track_id:
-                    hidden = shadow(a, b, tau, self.overlap_d2, self.config.shadow_overlap)
-                    if hidden is not None:
-                        out.add(hidden)
-        return sorted(out)
+        return shadowed_ids(confirmed, self._grid.near, tau, self.overlap_d2,
+                            self.config.shadow_overlap)
 
     def reported(self) -> list[Track]:
         """The tracks the inventory reports: confirmed and not :meth:`shadowed`, in id order."""
         hidden = set(self.shadowed())
-        return [
-            t
-            for t in self.tracks()
-            if t.status is TrackStatus.CONFIRMED and t.track_id not in hidden
-        ]
+        return [t for t in self.tracks()
+                if t.status is TrackStatus.CONFIRMED and t.track_id not in hidden]
 
     def heading_correction(self, reported: list[Track] | None = None) -> HeadingEstimate | None:
-        """The heading bias the :meth:`reported` trees show (edge.fusion.heading_check) where it
-        is beyond 3 sigma and 1.96 x :attr:`heading_sigma_deg`, else (or without
-        ``config.heading_correction``) None: what :meth:`trees` takes off."""
+        """The heading bias the :meth:`reported` trees show (edge.fusion.heading_check) where
+        APPLY_MIN_TREES of them put it beyond 3 sigma and 1.96 x :attr:`heading_sigma_deg`,
+        else (or without ``config.heading_correction``) None: what :meth:`trees` takes off."""
         est = heading_of(self.reported() if reported is None else reported)
-        if not self.config.heading_correction or est is None:
-            return None
-        return est if significant(est, self.heading_sigma_deg) else None
+        ok = self.config.heading_correction and est is not None and significant(
+            est, self.heading_sigma_deg, min_trees=APPLY_MIN_TREES)
+        return est if ok else None
 
     def trees(self) -> list[TreeEstimate]:
         """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
