@@ -273,7 +273,8 @@ class Pipeline:
             else:
                 job = replace(job, view=view, frame=frame)
         self.timings["prepare"] += time.perf_counter() - start
-        return PendingWindow(window.t_last_ns, counters, job=job)
+        return PendingWindow(window.t_last_ns, counters, job=job,
+                             antenna_en=self.track.antenna_of(pose)[0, :2])
 
     #: how much (ns) a camera frame's spacing may vary, for _detect_early
     FRAME_JITTER_NS = 5_000_000
@@ -323,9 +324,7 @@ class Pipeline:
         start = time.perf_counter()
         self.observations += found
         self.counters["observations"] += len(found)
-        # the antenna at the window's scan (its observations' t_ns), for the heading check
-        antenna = self.track.antenna_at(found[0].t_ns)[:2] if found else None
-        self.tree_map.update(found, done.bias_cov, antenna)
+        self.tree_map.update(found, done.bias_cov, pending.antenna_en)
         self.timings["fusion"] += time.perf_counter() - start
 
     def _camera_view(self, t_ns: int, calibration: CameraCalibration | None

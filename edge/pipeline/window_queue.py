@@ -15,6 +15,8 @@ from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from edge.pipeline.window_pool import WindowPool, WindowWorkerError
 from edge.pipeline.window_stage import (
     DetectionJob,
@@ -38,13 +40,15 @@ log = logging.getLogger(__name__)
 class PendingWindow:
     """A window between its job and its fusion: what the pipeline counted for it (applied when
     it is fused, before the job's own counts), its job (until it runs or is sent), and the job's
-    result or, sent to a worker, its Future."""
+    result or, sent to a worker, its Future; ``antenna_en``: the GNSS antenna (E, N) m at the
+    window's mid time, for the tree map's heading check."""
 
     t_last_ns: int
     counters: Counter[str]
     result: WindowResult | None = None
     future: Future[WindowResult] | None = None
     job: WindowJob | None = None
+    antenna_en: np.ndarray | None = None
 
 
 class WindowQueue:

@@ -231,11 +231,10 @@ class PoseTrack:
         p_base = antenna - R @ self._lever
         return Poses(t, R, p_base, cov, sigma_up, yaw_sigma, valid)
 
-    def antenna_at(self, t_ns: int) -> np.ndarray:
-        """The GNSS antenna's position (site ENU m, (3,)) at ``t_ns``: the base pose's, lever
-        arm included (what a heading error turns the scans about)."""
-        poses = self.at(np.array([t_ns]))
-        return poses.p_site_base[0] + poses.R_site_base[0] @ self._lever
+    def antenna_of(self, poses: Poses) -> np.ndarray:
+        """The GNSS antenna's positions (site ENU m, (N, 3)) at base poses from :meth:`at`:
+        the lever arm put back (what a heading error turns the scans about)."""
+        return poses.p_site_base + poses.R_site_base @ self._lever
 
     #: fixes (at most, within the last second) whose least-squares slope is the velocity that
     #: propagates the newest fix
