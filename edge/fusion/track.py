@@ -355,7 +355,8 @@ class Track:
         s = self.floor(gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
-        if self.heading is not None and self.heading.n:
+        if self.heading is not None and self.heading.n and (heading is not None
+                                                            or self.heading.swtu.any()):
             off = self.heading.taken_off(0.0 if heading is None else heading.yaw_rad)
             east, north = east - off[0], north - off[1]
             if heading is not None:
