@@ -29,7 +29,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.stats import t as student_t
 
-from edge.fusion.estimate import TrackStatus
 from edge.measure.types import StemObservation
 
 if TYPE_CHECKING:
@@ -48,7 +47,8 @@ class HeadingSums:
     swm = sum W m, swu = sum W u, uwu = sum u'W u, uwm = sum u'W m (W: the inverse of a
     reading's random position covariance), all of the readings as read, before a correction;
     swtu = sum W theta_i u: what the corrections the readings were fused with (theta_i, see
-    :func:`corrected`) took off. Kept by the tree's track (edge.fusion.track)."""
+    :func:`corrected`) took off. Kept by the tree's track (edge.fusion.track); ``first``
+    starts them from a tree's first reading."""
 
     ref: np.ndarray
     n: int = 0
@@ -62,7 +62,7 @@ class HeadingSums:
     @classmethod
     def first(cls, obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float = 0.0
               ) -> HeadingSums:
-        sums = cls(_read(obs, antenna_en, yaw_rad)[0])
+        sums = cls(np.array([obs.east_m, obs.north_m]))  # any nearby origin will do
         sums.add(obs, antenna_en, yaw_rad)
         return sums
 
@@ -181,9 +181,8 @@ OUTLIER_SIGMAS = 4.0
 #: vehicle has just passed, a bounded number however large the map
 REFRESH_BATCHES = 20
 REFRESH_RADIUS_M = 50.0
-#: how many sigmas that correction needs (see applied_yaw), and how many trees any correction
-#: needs (TreeMap.heading_correction too): under RTK float the drift of fewer can read as a
-#: bias of degrees
+#: how many sigmas that correction needs, and how many trees any correction needs
+#: (correction_of): under RTK float the drift of fewer can read as a bias of degrees
 APPLY_SIGMAS = 5.0
 APPLY_MIN_TREES = 10
 
@@ -218,14 +217,15 @@ def heading_of(tracks: Iterable[Track]) -> HeadingEstimate | None:
     return estimate_heading([t.heading for t in tracks if t.heading is not None])
 
 
-def applied_yaw(tracks: Iterable[Track], stated_sigma_deg: float | None) -> float:
-    """The yaw error (rad) to take off the readings about to be fused: the bias the confirmed
-    ``tracks`` show where it is :func:`significant` at APPLY_SIGMAS from APPLY_MIN_TREES trees
-    at least, else 0: a higher bar than for the trees' output, where it can still be
-    undone."""
-    est = heading_of(t for t in tracks if t.status is TrackStatus.CONFIRMED)
-    found = est is not None and significant(est, stated_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
-    return est.yaw_rad if found and est is not None else 0.0
+def correction_of(tracks: Iterable[Track], stated_sigma_deg: float | None,
+                  sigmas: float = 3.0) -> HeadingEstimate | None:
+    """The heading bias the tracks' readings show where APPLY_MIN_TREES of them at least put it
+    :func:`significant` at ``sigmas``, else None: what a tree map takes off (at 3 sigma from
+    its trees' output, where it can still be undone; at APPLY_SIGMAS from the readings before
+    they are fused)."""
+    est = heading_of(tracks)
+    found = est is not None and significant(est, stated_sigma_deg, sigmas, APPLY_MIN_TREES)
+    return est if found else None
 
 
 def significant(estimate: HeadingEstimate, stated_sigma_deg: float | None,

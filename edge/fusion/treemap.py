@@ -10,8 +10,9 @@ Per batch (one scan's observations):
    (``correlated_gate``) takes off the GNSS bias it shares with the observation (a scan apart
    nearly all of it; Track.innovation_systematic): confirmation needs readings that agree to the
    noise, so an undergrowth bush's scattered readings rarely chain into a "stem" under RTK float.
-2. Assignment. One ``scipy.optimize.linear_sum_assignment`` over the gated squared distances per
-   batch, so one scan's observation goes to at most one tree and vice versa.
+2. Assignment (edge.fusion.assignment): one ``scipy.optimize.linear_sum_assignment`` over the
+   gated squared distances per batch, so one scan's observation goes to at most one tree and
+   vice versa.
 3. Updates of assigned tracks; a new tentative track for each unassigned observation.
 4. Merging of duplicates: two tracks (at least one confirmed) whose stem circles overlap (centre
    distance below the sum of the radii, and below ``merge_max_distance_m``) and whose states
@@ -42,24 +43,20 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.stats import chi2
 
+from edge.fusion.assignment import assign
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
-    APPLY_MIN_TREES,
+    APPLY_SIGMAS,
     REFRESH_BATCHES,
     REFRESH_RADIUS_M,
     HeadingEstimate,
-    applied_yaw,
     corrected,
-    heading_of,
-    significant,
+    correction_of,
 )
 from edge.fusion.observation import (
     invalid_reason,
@@ -71,7 +68,6 @@ from edge.fusion.overlap import shadowed_ids
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
 
-_BIG = 1e12
 log = logging.getLogger(__name__)
 
 
@@ -213,14 +209,16 @@ class TreeMap:
 
     def _heading_yaw(self, antenna_en: np.ndarray | None) -> float:
         """The correction this batch's readings are fused with (0 without an antenna): the
-        :attr:`heading_applied` yaw, read anew every REFRESH_BATCHES batches from the trees
-        near the antenna (edge.fusion.heading_check.applied_yaw)."""
+        :attr:`heading_applied` yaw, read anew every REFRESH_BATCHES batches from the confirmed
+        trees near the antenna (edge.fusion.heading_check.correction_of at APPLY_SIGMAS)."""
         if antenna_en is None or not self.config.heading_correction:
             return 0.0
         if self.batches % REFRESH_BATCHES == 0:
-            near = self._grid.within(float(antenna_en[0]), float(antenna_en[1]), REFRESH_RADIUS_M)
-            self.heading_applied = applied_yaw([self._tracks[i] for i in near],
-                                               self.heading_sigma_deg)
+            near = [self._tracks[i] for i in self._grid.within(
+                float(antenna_en[0]), float(antenna_en[1]), REFRESH_RADIUS_M)]
+            est = correction_of([t for t in near if t.status is TrackStatus.CONFIRMED],
+                                self.heading_sigma_deg, APPLY_SIGMAS)
+            self.heading_applied = 0.0 if est is None else est.yaw_rad
         return self.heading_applied
 
     def _associate(
@@ -266,32 +264,7 @@ class TreeMap:
         ok = (d2 <= self.gate_d2) & (horiz <= self.config.search_radius_m)
         if not ok.any():
             return {}
-        pairs_obs_a = np.asarray(pairs_obs)[ok]
-        pairs_track_a = np.asarray(pairs_track)[ok]
-        d2_ok = d2[ok]
-        rows, row_idx = np.unique(pairs_obs_a, return_inverse=True)
-        cols, col_idx = np.unique(pairs_track_a, return_inverse=True)
-        n_rows = rows.size
-        graph = coo_matrix(
-            (np.ones(d2_ok.size), (row_idx, n_rows + col_idx)),
-            shape=(n_rows + cols.size, n_rows + cols.size),
-        )
-        _, labels = connected_components(graph, directed=False)
-        assigned: dict[int, int] = {}
-        # one assignment per connected group of gated pairs (same result as one global one)
-        pair_label = labels[row_idx]
-        order = np.argsort(pair_label, kind="stable")
-        splits = np.flatnonzero(np.diff(pair_label[order])) + 1
-        for group in np.split(order, splits):
-            g_rows, g_r = np.unique(row_idx[group], return_inverse=True)
-            g_cols, g_c = np.unique(col_idx[group], return_inverse=True)
-            cost = np.full((g_rows.size, g_cols.size), _BIG)
-            cost[g_r, g_c] = d2_ok[group]
-            r_sel, c_sel = linear_sum_assignment(cost)
-            for r, c in zip(r_sel, c_sel, strict=True):
-                if cost[r, c] < _BIG:
-                    assigned[int(rows[g_rows[r]])] = int(cols[g_cols[c]])
-        return assigned
+        return assign(np.asarray(pairs_obs)[ok], np.asarray(pairs_track)[ok], d2[ok])
 
     def _consistent(self, a: Track, b: Track) -> bool:
         """Two tracks, at least one confirmed, are one tree: their stem circles overlap (two real
@@ -392,13 +365,13 @@ class TreeMap:
                 if t.status is TrackStatus.CONFIRMED and t.track_id not in hidden]
 
     def heading_correction(self, reported: list[Track] | None = None) -> HeadingEstimate | None:
-        """The heading bias the :meth:`reported` trees show (edge.fusion.heading_check) where
-        APPLY_MIN_TREES of them put it beyond 3 sigma and 1.96 x :attr:`heading_sigma_deg`,
-        else (or without ``config.heading_correction``) None: what :meth:`trees` takes off."""
-        est = heading_of(self.reported() if reported is None else reported)
-        ok = self.config.heading_correction and est is not None and significant(
-            est, self.heading_sigma_deg, min_trees=APPLY_MIN_TREES)
-        return est if ok else None
+        """What :meth:`trees` takes off: the heading bias the :meth:`reported` trees show where
+        it is significant (edge.fusion.heading_check.correction_of, against
+        :attr:`heading_sigma_deg`); None without ``config.heading_correction``."""
+        if not self.config.heading_correction:
+            return None
+        return correction_of(self.reported() if reported is None else reported,
+                             self.heading_sigma_deg)
 
     def trees(self) -> list[TreeEstimate]:
         """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
