@@ -2,7 +2,8 @@
 
 - decode: packets/s of our Velodyne decoder and of velodyne_decoder on the same packets, at one
   rotation (75 packets) per call;
-- fusion: seconds per tree-map update with 100 and with 10,000 trees in the map;
+- fusion: seconds per tree-map update with 100 and with 10,000 trees in the map, and the map's
+  memory as bytes per tree plus bytes per observation;
 - detector: the committed stem detector, FP32 and INT8, at 1 and 2 threads: median latency of
   one inference on the input a 1280x800 frame gets (640x416 for the dynamic-input model) and of
   a whole ``detect`` on that frame (letterbox, decoding, NMS);
@@ -45,9 +46,9 @@ def bench_decode_figures() -> dict[str, Any]:
 
 
 def bench_fusion_figures() -> dict[str, Any]:
-    from edge.fusion.bench import run
+    from edge.fusion.bench import memory_per_tree, run
 
-    return run(sizes=(100, 10_000), repeats=2)
+    return run(sizes=(100, 10_000), repeats=2) | memory_per_tree()
 
 
 def _median_ms(fn, runs: int) -> float:

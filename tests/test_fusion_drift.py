@@ -66,7 +66,7 @@ def test_a_tree_whose_scatter_is_only_noise_reads_an_infinite_tau():
     # a bias that is small against the other systematic parts tells nothing about drift
     quiet = _moments(rng.normal(0, 0.05, (40, 2)), c=0.005**2, s=0.005**2 + 0.02**2)
     assert not quiet.informative()
-    assert map_tau_s([(quiet, t_ns)]) == math.inf
+    assert map_tau_s([(quiet, t_ns, None)]) == math.inf
 
 
 def test_fully_correlated_floor_is_the_squared_mean_sigma():

@@ -197,9 +197,11 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
         resumed.update(batch, cov)
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
-    # a schema-1 store (no drift column) and a schema-2 one (no heading sums) open, upgraded;
-    # their tracks load without what they lacked
-    for version, dropped in (("1", ("drift", "heading")), ("2", ("heading",))):
+    # stores of schema 1 (no drift column), 2 (no heading sums) and 3 (no counts of the DBH
+    # sequence) open, upgraded; their tracks load without what they lacked, one observation to
+    # each entry of the sequence
+    for version, dropped in (("1", ("drift", "heading", "dbh_counts")),
+                             ("2", ("heading", "dbh_counts")), ("3", ("dbh_counts",))):
         old = tmp_path / f"v{version}.sqlite"
         with TreeStore(old) as store:
             store.save_all(first)
@@ -211,8 +213,10 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
             upgraded = store.load()
             assert [t.track_id for t in upgraded.tracks()] == [t.track_id for t in first.tracks()]
             assert all(t.heading is None for t in upgraded.tracks())
+            assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
+                       for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
-                               ).fetchone() == ("3",)
+                               ).fetchone() == ("4",)

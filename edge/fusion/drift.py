@@ -193,10 +193,12 @@ class DriftMoments:
         c = float(np.trace(self.mean_c)) / 2.0
         return c > 0.0 and c >= self.sum_other / self.n
 
-    def tau_s(self, t_ns: np.ndarray) -> float:
+    def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None) -> float:
         """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
         1/n) matches the observed one (inf when the scatter is within the random noise; the
-        smallest grid tau when it exceeds all the GNSS bias could give)."""
+        smallest grid tau when it exceeds all the GNSS bias could give). ``t_ns``: the
+        observation times, or the times of entries of ``counts`` observations each
+        (edge.fusion.history)."""
         c = float(np.trace(self.mean_c)) / 2.0
         excess = self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
         if c <= 0.0 or excess <= 0.0:
@@ -205,7 +207,8 @@ class DriftMoments:
         # excess, found on a coarse subgrid and then between its two neighbours (the same index
         # as a search of the whole grid, at a sixth of the cost)
         def last_above(index: np.ndarray) -> int | None:
-            predicted = c * (1.0 - np.asarray(gm_average_factor(t_ns, TAU_GRID_S[index])))
+            k = gm_average_factor(t_ns, TAU_GRID_S[index], counts)
+            predicted = c * (1.0 - np.asarray(k))
             above = np.flatnonzero(predicted >= excess)
             return int(index[above[-1]]) if above.size else None
 
@@ -244,10 +247,11 @@ class DriftMoments:
         return cls(a[0:2].copy(), int(a[2]), a[3:5].copy(), dd, float(a[8]), c, float(a[12]))
 
 
-def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray]]) -> float:
+def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray, np.ndarray | None]]) -> float:
     """The map's GNSS-bias correlation time (s): the median of the informative trees' taus
-    (each item: a tree's moments and its observation times, int64 ns); inf with none."""
-    taus = [m.tau_s(t) for m, t in items if m.informative()]
+    (each item: a tree's moments, its observation times (int64 ns) and the observations at each
+    time, None for one each: :meth:`DriftMoments.tau_s`); inf with none."""
+    taus = [m.tau_s(t, c) for m, t, c in items if m.informative()]
     if not taus:
         return math.inf
     return float(np.median(np.array(taus)))

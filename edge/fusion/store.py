@@ -28,15 +28,19 @@ from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments
 from edge.fusion.estimate import TrackStatus
 from edge.fusion.heading_check import HeadingSums
+from edge.fusion.history import History
 from edge.fusion.track import Track
 from edge.fusion.treemap import TreeMap
 
-SCHEMA_VERSION = "3"
-#: older schemas this edge upgrades in place (1: no drift moments, 2: no heading sums; what is
-#: missing loads as None)
-_ADD_DRIFT, _ADD_HEADING = ("ALTER TABLE tracks ADD COLUMN drift BLOB",
-                            "ALTER TABLE tracks ADD COLUMN heading BLOB")
-_UPGRADES = {"1": (_ADD_DRIFT, _ADD_HEADING), "2": (_ADD_HEADING,)}
+SCHEMA_VERSION = "4"
+#: older schemas this edge upgrades in place (1: no drift moments, 2: no heading sums, 3: no
+#: observation counts of the DBH sequence; missing moments and sums load as None, missing counts
+#: as one observation per entry)
+_ADD_DRIFT, _ADD_HEADING, _ADD_COUNTS = ("ALTER TABLE tracks ADD COLUMN drift BLOB",
+                                         "ALTER TABLE tracks ADD COLUMN heading BLOB",
+                                         "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB")
+_UPGRADES = {"1": (_ADD_DRIFT, _ADD_HEADING, _ADD_COUNTS), "2": (_ADD_HEADING, _ADD_COUNTS),
+             "3": (_ADD_COUNTS,)}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -58,16 +62,17 @@ CREATE TABLE IF NOT EXISTS tracks (
     based_on TEXT NOT NULL,
     units TEXT NOT NULL,
     drift BLOB,
-    heading BLOB
+    heading BLOB,
+    dbh_counts BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
 
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
-    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading"
+    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts"
 )
-_N_COLUMNS = 18
+_N_COLUMNS = 19
 
 
 class StoreError(InputError):
@@ -79,7 +84,7 @@ def _f64(a: np.ndarray) -> bytes:
 
 
 def _row(track: Track) -> tuple:
-    t, values, sigmas = track.dbh_sequence
+    h = track.history
     return (
         track.track_id,
         track.status.value,
@@ -92,13 +97,14 @@ def _row(track: Track) -> tuple:
         _f64(track.sys_sum_pos),
         float(track.sys_w_dbh),
         float(track.sys_sum_dbh),
-        np.ascontiguousarray(t, dtype="<i8").tobytes(),
-        _f64(values),
-        _f64(sigmas),
+        np.ascontiguousarray(h.t_ns, dtype="<i8").tobytes(),
+        _f64(h.values_cm),
+        _f64(h.sigmas_cm),
         json.dumps(list(track.based_on)),
         json.dumps(list(track.units)),
         None if track.drift is None else _drift_bytes(track.drift),
         None if track.heading is None else _f64(track.heading.to_array()),
+        _f64(h.counts),
     )
 
 
@@ -149,6 +155,7 @@ def _track(row: tuple) -> Track:
         units,
         drift,
         heading,
+        counts,
     ) = row
     return Track(
         int(tid),
@@ -162,9 +169,9 @@ def _track(row: tuple) -> Track:
         sys_sum_pos=np.frombuffer(s_pos, dtype="<f8").reshape(2, 2),
         sys_w_dbh=float(w_dbh),
         sys_sum_dbh=float(s_dbh),
-        dbh_t_ns=np.frombuffer(t, dtype="<i8"),
-        dbh_values_cm=np.frombuffer(v, dtype="<f8"),
-        dbh_sigmas_cm=np.frombuffer(sg, dtype="<f8"),
+        history=History(np.frombuffer(t, dtype="<i8"), np.frombuffer(v, dtype="<f8"),
+                        np.frombuffer(sg, dtype="<f8"),
+                        None if counts is None else np.frombuffer(counts, dtype="<f8")),
         based_on=tuple(json.loads(based)),
         units=tuple(json.loads(units)),
         drift=_drift(drift),

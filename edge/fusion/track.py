@@ -8,7 +8,8 @@ scan is z_i = s + b + e_i, where e_i ~ N(0, R_i) is independent between scans (t
 DBH, a slowly drifting RTK bias, the extrinsic calibration). Position and DBH errors are taken as
 uncorrelated.
 
-- A filterpy ``KalmanFilter`` with F = I (a stem does not move) and a small process noise
+- A Kalman filter (filterpy's ``predict`` and ``update``; the track keeps only x and P) with
+  F = I (a stem does not move) and a small process noise
   Q = diag(qp^2, qp^2, qd^2) * dt (``process_sigma_*`` per sqrt(second) of observation time) is
   updated with the RANDOM covariances only: its covariance P is the error of averaging e_i, which
   shrinks about as 1/n.
@@ -37,12 +38,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
+from filterpy.kalman import predict as kf_predict
+from filterpy.kalman import update as kf_update
 
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.heading_check import HeadingEstimate, HeadingSums
+from edge.fusion.history import History
 from edge.fusion.observation import (
     observation_vector,
     psd_clip,
@@ -54,6 +57,8 @@ from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
 _NS = 1_000_000_000
+#: the static model's transition and the direct observation of the state
+_EYE3 = np.eye(3)
 
 
 def _weights(r: np.ndarray) -> tuple[float, float]:
@@ -83,20 +88,16 @@ class Track:
         sys_sum_pos: np.ndarray,
         sys_w_dbh: float,
         sys_sum_dbh: float,
-        dbh_t_ns: np.ndarray,
-        dbh_values_cm: np.ndarray,
-        dbh_sigmas_cm: np.ndarray,
+        history: History,
         based_on: tuple[str, ...],
         units: tuple[str, ...],
         drift: DriftMoments | None = None,
         heading: HeadingSums | None = None,
     ) -> None:
         self.track_id = track_id
-        self.kf = KalmanFilter(dim_x=3, dim_z=3)
-        self.kf.F = np.eye(3)
-        self.kf.H = np.eye(3)
-        self.kf.x = np.asarray(x, dtype=np.float64).reshape(3, 1).copy()
-        self.kf.P = np.asarray(p, dtype=np.float64).reshape(3, 3).copy()
+        #: filter state (3, 1) and its covariance (3, 3), random part only
+        self._x = np.asarray(x, dtype=np.float64).reshape(3, 1).copy()
+        self._p = np.asarray(p, dtype=np.float64).reshape(3, 3).copy()
         self.status = status
         self.n_obs = n_obs
         self.first_seen_ns = first_seen_ns
@@ -105,9 +106,8 @@ class Track:
         self.sys_sum_pos = np.asarray(sys_sum_pos, dtype=np.float64).reshape(2, 2).copy()
         self.sys_w_dbh = sys_w_dbh
         self.sys_sum_dbh = sys_sum_dbh
-        self._dbh_t: list[int] = [int(t) for t in np.asarray(dbh_t_ns, dtype=np.int64)]
-        self._dbh_values: list[float] = [float(v) for v in dbh_values_cm]
-        self._dbh_sigmas: list[float] = [float(v) for v in dbh_sigmas_cm]
+        #: the observations' times, DBH and random sigmas (bounded: edge.fusion.history)
+        self.history = history
         self.based_on = based_on
         self.units = units
         #: moments for the GNSS drift model (None: no GNSS-bias covariance was given)
@@ -153,9 +153,7 @@ class Track:
             sys_sum_pos=w_pos * sqrtm_psd(s[:2, :2]),
             sys_w_dbh=w_dbh,
             sys_sum_dbh=w_dbh * math.sqrt(s[2, 2]),
-            dbh_t_ns=np.array([obs.t_ns], dtype=np.int64),
-            dbh_values_cm=np.array([obs.dbh_cm]),
-            dbh_sigmas_cm=np.array([obs.sigma_dbh_random_cm]),
+            history=History.first(obs.t_ns, obs.dbh_cm, obs.sigma_dbh_random_cm),
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
             drift=drift,
@@ -166,12 +164,12 @@ class Track:
     @property
     def x(self) -> np.ndarray:
         """Filter state (east m, north m, dbh cm), shape (3,)."""
-        return self.kf.x[:, 0]
+        return self._x[:, 0]
 
     @property
     def p_random(self) -> np.ndarray:
         """(3, 3) covariance of the filter (random part only)."""
-        return self.kf.P
+        return self._p
 
     @property
     def s_systematic(self) -> np.ndarray:
@@ -200,8 +198,8 @@ class Track:
     def gnss_weights(self) -> tuple[np.ndarray, np.ndarray]:
         """(t_ns int64, weight) of each observation in the GNSS averaging: the DBH random
         information 1 / sigma^2 (see :meth:`gnss_average_factor`)."""
-        t, _, sigmas = self.dbh_sequence
-        return t, 1.0 / np.maximum(sigmas, 1e-9) ** 2
+        h = self.history
+        return h.t_ns, 1.0 / np.maximum(h.sigmas_cm, 1e-9) ** 2
 
     def innovation_systematic(
         self,
@@ -256,9 +254,9 @@ class Track:
         add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en,
         antenna_en, yaw_rad: see :meth:`start`; a track started without a GNSS-bias covariance
         keeps no drift moments)."""
-        self.kf.predict(Q=self.process_noise(obs.t_ns, config))
+        x, p = kf_predict(self._x, self._p, F=_EYE3, Q=self.process_noise(obs.t_ns, config))
         r = random_covariance(obs)
-        self.kf.update(observation_vector(obs), R=r)
+        self._x, self._p = kf_update(x, p, observation_vector(obs), R=r, H=_EYE3)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
         self.sys_w_pos += w_pos
@@ -279,9 +277,7 @@ class Track:
         self.n_obs += 1
         self.first_seen_ns = min(self.first_seen_ns, obs.t_ns)
         self.last_seen_ns = max(self.last_seen_ns, obs.t_ns)
-        self._dbh_t.append(obs.t_ns)
-        self._dbh_values.append(obs.dbh_cm)
-        self._dbh_sigmas.append(obs.sigma_dbh_random_cm)
+        self.history.add(obs.t_ns, obs.dbh_cm, obs.sigma_dbh_random_cm)
         self.based_on = tuple(sorted(set(self.based_on) | set(_tokens(obs.based_on, obs.source))))
         if self.status is TrackStatus.TENTATIVE and self.n_obs >= config.confirm_hits:
             self.status = TrackStatus.CONFIRMED
@@ -290,12 +286,12 @@ class Track:
         """Merge ``other`` (the same tree) into this track: the two filter states are fused as
         independent estimates (information form), the floors, counts, sequences and provenance
         are pooled."""
-        info_a = np.linalg.inv(self.kf.P)
-        info_b = np.linalg.inv(other.kf.P)
+        info_a = np.linalg.inv(self._p)
+        info_b = np.linalg.inv(other.p_random)
         p = np.linalg.inv(info_a + info_b)
         x = p @ (info_a @ self.x + info_b @ other.x)
-        self.kf.x = x.reshape(3, 1)
-        self.kf.P = 0.5 * (p + p.T)
+        self._x = x.reshape(3, 1)
+        self._p = 0.5 * (p + p.T)
         self.sys_w_pos += other.sys_w_pos
         self.sys_sum_pos = self.sys_sum_pos + other.sys_sum_pos
         self.sys_w_dbh += other.sys_w_dbh
@@ -311,13 +307,7 @@ class Track:
         self.n_obs += other.n_obs
         self.first_seen_ns = min(self.first_seen_ns, other.first_seen_ns)
         self.last_seen_ns = max(self.last_seen_ns, other.last_seen_ns)
-        t = np.array(self._dbh_t + other._dbh_t, dtype=np.int64)
-        values = np.array(self._dbh_values + other._dbh_values)
-        sigmas = np.array(self._dbh_sigmas + other._dbh_sigmas)
-        order = np.argsort(t, kind="stable")
-        self._dbh_t = [int(v) for v in t[order]]
-        self._dbh_values = [float(v) for v in values[order]]
-        self._dbh_sigmas = [float(v) for v in sigmas[order]]
+        self.history = self.history.merged(other.history)
         self.based_on = tuple(sorted(set(self.based_on) | set(other.based_on)))
         self.units = tuple(sorted(set(self.units) | set(other.units)))
         confirmed = TrackStatus.CONFIRMED in (self.status, other.status)
@@ -329,15 +319,6 @@ class Track:
         """True for a tentative track not confirmed within the window (observation time)."""
         window_ns = int(config.tentative_window_s * _NS)
         return self.status is TrackStatus.TENTATIVE and now_ns - self.first_seen_ns > window_ns
-
-    @property
-    def dbh_sequence(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(t_ns int64, dbh cm, random sigma cm) of every observation, in time order."""
-        return (
-            np.array(self._dbh_t, dtype=np.int64),
-            np.array(self._dbh_values, dtype=np.float64),
-            np.array(self._dbh_sigmas, dtype=np.float64),
-        )
 
     def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
                  heading: HeadingEstimate | None = None) -> TreeEstimate:
@@ -351,7 +332,7 @@ class Track:
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
         """
         x = self.x
-        p = self.kf.P
+        p = self._p
         s = self.floor(gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
@@ -366,8 +347,8 @@ class Track:
         dbh = float(x[2])
         dbh_var_random = float(p[2, 2])
         if config.dbh_filter != "fusion":
-            _, values, sigmas = self.dbh_sequence
-            dbh, dbh_var_random = apply_filter(config.dbh_filter, values, sigmas)
+            dbh, dbh_var_random = apply_filter(config.dbh_filter, self.history.values_cm,
+                                               self.history.sigmas_cm)
         cov.setflags(write=False)
         return TreeEstimate(
             tree_id=self.track_id,

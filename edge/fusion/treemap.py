@@ -337,7 +337,7 @@ class TreeMap:
                 continue
             cached = self._tau_cache.get(track_id)
             if cached is None or cached[0] != t.n_obs:
-                tau = map_tau_s([(t.drift, t.dbh_sequence[0])])
+                tau = map_tau_s([(t.drift, t.history.t_ns, t.history.counts)])
                 cached = (t.n_obs, tau, t.drift.informative())
                 self._tau_cache[track_id] = cached
             if cached[2]:

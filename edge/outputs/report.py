@@ -86,8 +86,8 @@ class ReportBuilder:
         tentative = sum(1 for t in treemap.tracks() if t.status is TrackStatus.TENTATIVE)
         series = []  # each reported tree's DBH sequence with the fusion's estimate
         for t in treemap.reported():
-            _, values, sigmas = t.dbh_sequence
-            series.append(DbhSeries(t.track_id, values, sigmas, float(t.x[2]),
+            h = t.history
+            series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, float(t.x[2]),
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
