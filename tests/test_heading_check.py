@@ -139,23 +139,31 @@ def test_the_map_takes_a_bias_its_heading_sigma_does_not_cover_off_its_trees(tmp
     assert len(biased.trees()) == len(left.trees()) == 12
     assert np.sqrt(np.mean(_errors(left, TRUE) ** 2)) > 0.08  # 0.8 deg at 3-10 m
     assert np.sqrt(np.mean(_errors(biased, TRUE) ** 2)) < 0.02
-    # within what the stated sigma covers, the trees are left as read (what the readings'
-    # corrections took off is put back)
+    # the readings fused corrected, and the trees moved to the correction (Track.realign),
+    # split no tree: the map left as read keeps some of their readings in tentative tracks
+    assert len(biased.tracks()) == 12 < len(left.tracks())
+    # within what the stated sigma covers, the trees are put back as read (what the readings'
+    # corrections took off): where they hold the same readings, where the map left as read has
+    # them
     biased.heading_sigma_deg = 0.5
     assert biased.heading_correction() is None
-    np.testing.assert_allclose([(t.east_m, t.north_m) for t in biased.trees()],
-                               [(t.east_m, t.north_m) for t in left.trees()], rtol=0, atol=1e-9)
+    same = [(a, b) for a, b in zip(biased.trees(), left.trees(), strict=True) if a.n_obs == b.n_obs]
+    assert len(same) >= 9
+    np.testing.assert_allclose([(a.east_m, a.north_m) for a, _ in same],
+                               [(b.east_m, b.north_m) for _, b in same], rtol=0, atol=1e-9)
 
 
 def test_a_large_bias_is_taken_off_the_readings_before_they_are_associated(tmp_path) -> None:
     scans = _scans(_drive_by(-2.0, np.random.default_rng(12)))
     on = _feed(TreeMap(), scans)
     off = _feed(TreeMap(FusionConfig(heading_correction=False)), scans)
-    # read back from the first ten trees and then taken off the readings: fewer trees split
-    # by readings that swing across the line of sight; every reported one where it stands
+    # read back from the first ten trees and then taken off the readings, the trees split
+    # before that moved to it and merged (Track.realign): one tree for each stem, where the
+    # map left as read splits some by readings that swing across the line of sight; every
+    # reported one where it stands
     assert math.degrees(-on.heading_applied) == pytest.approx(-2.0, abs=0.1)
     assert off.heading_applied == 0.0
-    assert len(on.trees()) < len(off.trees())
+    assert len(on.tracks()) == len(on.trees()) == len(TRUE) < len(off.trees())
     assert np.sqrt(np.mean(_errors(on, TRUE) ** 2)) < 0.02
     # a map stored halfway goes on as the uninterrupted one: its readings' sums and the
     # correction it applies are stored with it

@@ -118,6 +118,13 @@ class HeadingSums:
         took off already."""
         return np.linalg.solve(self.sw, yaw_rad * self.swu - self.swtu)
 
+    def retake(self, yaw_rad: float) -> np.ndarray:
+        """Count every reading as fused with the correction ``yaw_rad`` instead of its own:
+        returns what to take off the fused position for that, (2,) m (:meth:`taken_off`)."""
+        shift = self.taken_off(yaw_rad)
+        self.swtu = yaw_rad * self.swu
+        return shift
+
     def to_array(self) -> np.ndarray:
         """Every field as 15 doubles (the store's blob)."""
         return np.concatenate([self.ref, [float(self.n)], self.sw.ravel(), self.swm, self.swu,
@@ -181,6 +188,9 @@ OUTLIER_SIGMAS = 4.0
 #: vehicle has just passed, a bounded number however large the map
 REFRESH_BATCHES = 20
 REFRESH_RADIUS_M = 50.0
+#: a tree near the antenna is moved to a changed correction (Track.realign) when that moves it
+#: by more than this (m)
+REALIGN_MIN_M = 1e-4
 #: how many sigmas that correction needs, and how many trees any correction needs
 #: (correction_of): under RTK float the drift of fewer can read as a bias of degrees
 APPLY_SIGMAS = 5.0

@@ -282,6 +282,16 @@ class Track:
         if self.status is TrackStatus.TENTATIVE and self.n_obs >= config.confirm_hits:
             self.status = TrackStatus.CONFIRMED
 
+    def realign(self, yaw_rad: float) -> None:
+        """Move the state to where it would be had every reading been fused with the heading
+        correction ``yaw_rad`` (edge.fusion.heading_check ``corrected``), so that readings fused
+        with it are compared with the tree where they would put it. What :meth:`estimate`
+        reports does not change (it takes the same bias off either way)."""
+        if self.heading is None or not self.heading.n:
+            return
+        shift = self.heading.retake(yaw_rad)
+        self._x = self._x - np.array([[shift[0]], [shift[1]], [0.0]])
+
     def absorb(self, other: Track, config: FusionConfig) -> None:
         """Merge ``other`` (the same tree) into this track: the two filter states are fused as
         independent estimates (information form), the floors, counts, sequences and provenance

@@ -51,12 +51,16 @@ from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
+    APPLY_MIN_TREES,
     APPLY_SIGMAS,
+    REALIGN_MIN_M,
     REFRESH_BATCHES,
     REFRESH_RADIUS_M,
     HeadingEstimate,
     corrected,
     correction_of,
+    heading_of,
+    significant,
 )
 from edge.fusion.observation import (
     invalid_reason,
@@ -152,7 +156,7 @@ class TreeMap:
 
         An unusable observation (:func:`invalid_reason`) is skipped, counted in ``skipped`` and
         logged; the rest of the batch is fused."""
-        yaw = self._heading_yaw(antenna_en)
+        yaw, realigned = self._heading_yaw(antenna_en)
         if yaw:
             observations = [corrected(o, antenna_en, yaw) for o in observations]
         if gnss_bias_cov_en is not None:
@@ -161,7 +165,10 @@ class TreeMap:
                 self.skipped["non_finite_gnss_bias"] += 1
                 gnss_bias_cov_en = None
         touched: set[int] = set()
-        removed_confirmed: set[int] = set()
+        # the trees a changed correction moved: their duplicates (split while the readings were
+        # fused with another correction) can be merged now
+        removed_confirmed = self._merge(realigned, touched)
+        self._dirty.update(i for i in realigned if i in self._tracks)
         usable = []
         for obs in observations:
             reason = invalid_reason(obs)
@@ -207,19 +214,34 @@ class TreeMap:
         return sorted(i for i in touched
                       if i in self._tracks and self._tracks[i].status is TrackStatus.CONFIRMED)
 
-    def _heading_yaw(self, antenna_en: np.ndarray | None) -> float:
+    def _heading_yaw(self, antenna_en: np.ndarray | None) -> tuple[float, list[int]]:
         """The correction this batch's readings are fused with (0 without an antenna): the
         :attr:`heading_applied` yaw, read anew every REFRESH_BATCHES batches from the confirmed
-        trees near the antenna (edge.fusion.heading_check.correction_of at APPLY_SIGMAS)."""
+        trees near the antenna where APPLY_MIN_TREES of them tell (0 where it is not
+        :func:`significant` at APPLY_SIGMAS; kept where fewer trees tell, as along a stretch
+        without trees or when split trees are merged: a heading bias is the rig's); and
+        the ids of the trees near the antenna moved to a changed correction (Track.realign),
+        the trees the next readings can be of (the others are moved when the vehicle is back
+        near them)."""
         if antenna_en is None or not self.config.heading_correction:
-            return 0.0
+            return 0.0, []
+        realigned: list[int] = []
         if self.batches % REFRESH_BATCHES == 0:
             near = [self._tracks[i] for i in self._grid.within(
                 float(antenna_en[0]), float(antenna_en[1]), REFRESH_RADIUS_M)]
-            est = correction_of([t for t in near if t.status is TrackStatus.CONFIRMED],
-                                self.heading_sigma_deg, APPLY_SIGMAS)
-            self.heading_applied = 0.0 if est is None else est.yaw_rad
-        return self.heading_applied
+            est = heading_of([t for t in near if t.status is TrackStatus.CONFIRMED])
+            applied = self.heading_applied
+            if est is not None and est.trees >= APPLY_MIN_TREES:
+                found = significant(est, self.heading_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
+                applied = est.yaw_rad if found else 0.0
+            for track in near:
+                if track.heading is not None and track.heading.n and np.abs(
+                        track.heading.taken_off(applied)).max() > REALIGN_MIN_M:
+                    track.realign(applied)
+                    self._grid.put(track.track_id, track.x[0], track.x[1])
+                    realigned.append(track.track_id)
+            self.heading_applied = applied
+        return self.heading_applied, sorted(realigned)
 
     def _associate(
         self,
