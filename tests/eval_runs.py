@@ -8,7 +8,8 @@ Usage (from the repository root, in the venv)::
 Each argument is a folder with recording.mcap and truth.csv (what ``edge simulate`` writes). The
 recording goes through the whole pipeline (:class:`edge.pipeline.pipeline.Pipeline`) once; its
 stem observations (grouped into the pipeline's batches by their scan time) and site origin are
-cached under ``--cache`` so that later runs re-fuse them without replaying (``--fresh`` replays
+cached under ``--cache`` (with the GNSS-bias covariance and the antenna position of each batch) so
+that later runs re-fuse them without replaying (``--fresh`` replays
 again, e.g. after a change in measurement). The fusion is then run on the cached batches with the
 default :class:`edge.fusion.FusionConfig` changed by ``--set`` (e.g. ``--set merge_probability=
 0.9999``), and the inventory is scored by :func:`edge.outputs.evaluate.evaluate` (``edge
@@ -62,6 +63,7 @@ class Observed:
     batches: list[list[StemObservation]]
     origin: tuple[float, float, float]
     gnss_bias: list[np.ndarray | None] = dataclasses.field(default_factory=list)
+    antenna: list[np.ndarray | None] = dataclasses.field(default_factory=list)
 
 
 def observe(run_dir: Path, config: EdgeConfig) -> Observed:
@@ -71,20 +73,22 @@ def observe(run_dir: Path, config: EdgeConfig) -> Observed:
     pipeline = Pipeline(rig_of(recording), config, site_origin=config.site.origin)
     batches: list[list[StemObservation]] = []
     bias: list[np.ndarray | None] = []
+    antenna: list[np.ndarray | None] = []
     real_update = pipeline.tree_map.update
 
-    def recording_update(observations, gnss_bias_cov_en=None):
+    def recording_update(observations, gnss_bias_cov_en=None, antenna_en=None):
         if observations:
             batches.append(list(observations))
             bias.append(None if gnss_bias_cov_en is None else np.array(gnss_bias_cov_en))
-        return real_update(observations, gnss_bias_cov_en)
+            antenna.append(None if antenna_en is None else np.array(antenna_en))
+        return real_update(observations, gnss_bias_cov_en, antenna_en)
 
     pipeline.tree_map.update = recording_update
     replay(recording, pipeline, config=config.replay, progress=False)
     pipeline.finish()
     if pipeline.site is None:
         raise SystemExit(f"{recording}: no GNSS fix")
-    return Observed(batches, tuple(pipeline.site.origin), bias)
+    return Observed(batches, tuple(pipeline.site.origin), bias, antenna)
 
 
 def cached_observe(run_dir: Path, cache: Path | None, fresh: bool) -> Observed:
@@ -105,8 +109,9 @@ def fuse(observed: Observed, config: FusionConfig, no_drift: bool = False) -> Tr
     """The batches through a fresh tree map (``no_drift``: without the GNSS-bias covariances)."""
     treemap = TreeMap(config)
     bias = getattr(observed, "gnss_bias", None) or [None] * len(observed.batches)
-    for batch, cov in zip(observed.batches, bias, strict=True):
-        treemap.update(batch, None if no_drift else cov)
+    antenna = getattr(observed, "antenna", None) or [None] * len(observed.batches)
+    for batch, cov, at in zip(observed.batches, bias, antenna, strict=True):
+        treemap.update(batch, None if no_drift else cov, at)
     return treemap
 
 

@@ -24,8 +24,8 @@ class Candidate:
     centre: np.ndarray
     var_lidar: float  # cm^2
     var_fit: float  # cm^2
-    var_edge: float  # cm^2, the footprint widening common to a silhouette side (shared by all
-    #   circle-kind candidates: the same physical edges)
+    var_edge: float  # cm^2, the beam footprint's widening of the silhouette sides (shared by
+    #   all candidates: the same physical edges; systematic between sweeps)
     kind: str  # "circle" | "extreme": which shape-error model applies
     excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
     cov_lidar: np.ndarray  # m^2 (including the common edge part)
@@ -60,9 +60,9 @@ def extreme_candidate(ext: ExtremeEstimate) -> Candidate:
         "extreme",
         200.0 * ext.radius_m,
         ext.centre_en,
-        4e4 * ext.var_radius,
+        4e4 * (ext.var_radius - ext.var_radius_footprint),
         0.0,
-        0.0,
+        4e4 * ext.var_radius_footprint,
         "extreme",
         0.0,
         ext.cov_centre,

@@ -135,7 +135,9 @@ class ExtremeEstimate:
     """Extreme-points (silhouette) estimate of one stem section.
 
     radius_m and centre_en (site EN m) with their LiDAR-noise variances (m^2): var_radius and
-    cov_centre (2x2), which include azimuth quantisation, beam divergence, angle and range noise.
+    cov_centre (2x2), which include azimuth quantisation, beam divergence, angle and range noise;
+    var_radius_footprint: the beam footprint's share of var_radius (the widening of the
+    silhouette, the same physics in every sweep that sees the stem from that range).
     """
 
     radius_m: float
@@ -148,6 +150,7 @@ class ExtremeEstimate:
     front_range_m: float
     ring_radii_m: np.ndarray
     view_dir: np.ndarray  # unit vector sensor -> stem centre (EN)
+    var_radius_footprint: float = 0.0
 
 
 def extreme_points_diameter(
@@ -222,6 +225,7 @@ def extreme_points_diameter(
         front_range_m=rho_f,
         ring_radii_m=radii,
         view_dir=u,
+        var_radius_footprint=float(dr_dhalf**2 * w_ang**2 / 4),
     )
 
 

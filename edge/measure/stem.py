@@ -280,8 +280,9 @@ def measure_stem(
     s_edge_u = np.sqrt([c.var_edge for c in used])
     circ_u = np.array([c.kind != "extreme" for c in used])
     corr_edge = np.where(circ_u[:, None] & circ_u[None, :], 1.0, corr)
-    var["lidar"] = float((w * s_lidar) @ corr @ (w * s_lidar)) + float(
-        (w * s_edge_u) @ corr_edge @ (w * s_edge_u))
+    v_edge = float((w * s_edge_u) @ corr_edge @ (w * s_edge_u))
+    var["lidar"] = float((w * s_lidar) @ corr @ (w * s_lidar)) + (1 - unc.FOOTPRINT_COMMON) * v_edge
+    var["footprint"] = unc.FOOTPRINT_COMMON * v_edge
     var["fit"] = float((w * s_fit) @ corr @ (w * s_fit))
     shape_sub = c_shape[np.ix_(idx, idx)]
     var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
@@ -363,7 +364,8 @@ def measure_stem(
     var["correction"] = float(s_corr) ** 2
 
     random_d = var["lidar"] + var["fit"] + var["segmentation"]
-    sys_d = var["shape"] + var["extrinsic"] + var["pose"] + var["correction"]
+    sys_d = (var["footprint"] + var["shape"] + var["extrinsic"] + var["pose"]
+             + var["correction"])
     cov_random = cov["lidar"] + cov["fit"] + cov["segmentation"] + pose_rand
     cov_sys = cov["shape"] + cov["extrinsic"] + pose_sys
     return StemObservation(

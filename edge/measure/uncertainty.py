@@ -3,6 +3,16 @@
 Stages (the names of StemObservation.budget / position_budget):
 - lidar: range and beam-angle noise and azimuth quantisation propagated through each candidate
   (circle: sandwich covariance of the per-point sigmas; extreme: the silhouette-angle algebra).
+- footprint: the part common to a stem's readings of the beam footprint's widening of its
+  silhouette sides (edge samples off the surface, the extreme points' edges: a return fires while
+  any part of the footprint clips the stem; DBH only, its share of the centre stays in lidar). The
+  widening lies in [0, w] and is corrected by its midpoint; each reading books the largest
+  variance a distribution on that interval can have, w^2 / 4. Of it, FOOTPRINT_COMMON = 1/3 (a
+  uniform distribution's w^2 / 12) is taken as common to the readings (the same physics at about
+  the same range), the rest as varying with what lies behind each edge as the vehicle passes
+  (lidar). All of it random averaged away over the 40-60 readings of a far stem: on eight
+  simulated drives the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma (95 %
+  coverage 0.74); with this share 1.20x (0.89), over all 185 stems within 15 m 0.908 -> 0.957.
 - fit: the residual scatter beyond that noise (mixed pixels, bark, clutter kept by the robust loss),
   i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero; plus the noise share of the
   candidates' disagreement beyond their sigmas (the PDG scale factor, see shape).
@@ -29,7 +39,7 @@ Stages (the names of StemObservation.budget / position_budget):
 - correction: the Corrector's own sigma (0 for the identity).
 
 Random between scans: lidar, fit, segmentation, the non-bias part of pose. Systematic (common to all
-scans of a tree): shape, extrinsic, pose bias and heading, correction.
+scans of a tree): footprint, shape, extrinsic, pose bias and heading, correction.
 """
 
 from __future__ import annotations
@@ -52,7 +62,11 @@ __all__ = [
     "view_cov",
 ]
 
-STAGES = ("lidar", "extrinsic", "segmentation", "pose", "fit", "shape", "correction")
+#: the share of the footprint widening's variance common to a stem's readings (module doc)
+FOOTPRINT_COMMON = 1.0 / 3.0
+
+STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "pose", "fit", "shape",
+          "correction")
 
 SHAPE_ARCS_DEG = np.array([60, 90, 120, 150, 180, 240, 300, 360], float)
 # Second moments over view directions, per unit relative amplitude of harmonic k = 2, 3, 4, 5
