@@ -25,7 +25,8 @@ class Candidate:
     var_lidar: float  # cm^2
     var_fit: float  # cm^2
     var_edge: float  # cm^2, the beam footprint's widening of the silhouette sides (shared by
-    #   all candidates: the same physical edges; systematic between sweeps)
+    #   all candidates: the same physical edges; uncertainty.FOOTPRINT_COMMON of it is common
+    #   to a stem's readings)
     kind: str  # "circle" | "extreme": which shape-error model applies
     excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
     cov_lidar: np.ndarray  # m^2 (including the common edge part)
