@@ -238,6 +238,20 @@ def correction_of(tracks: Iterable[Track], stated_sigma_deg: float | None,
     return est if found else None
 
 
+def applied_yaw(tracks: Iterable[Track], stated_sigma_deg: float | None, current_rad: float
+                ) -> float:
+    """The yaw (rad) a tree map takes off its readings before they are fused, read from the
+    confirmed tracks near the vehicle: the bias where APPLY_MIN_TREES of them put it
+    :func:`significant` at APPLY_SIGMAS, 0 where as many do not, and ``current_rad`` where
+    fewer tell (along a stretch without trees, or once split trees are merged: a heading bias
+    is the rig's, it does not go away)."""
+    est = heading_of(tracks)
+    if est is None or est.trees < APPLY_MIN_TREES:
+        return current_rad
+    found = significant(est, stated_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
+    return est.yaw_rad if found else 0.0
+
+
 def significant(estimate: HeadingEstimate, stated_sigma_deg: float | None,
                 sigmas: float = 3.0, min_trees: int = MIN_TREES) -> bool:
     """Whether the bias, read from ``min_trees`` trees at least, is both beyond ``sigmas``

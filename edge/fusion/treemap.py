@@ -51,16 +51,13 @@ from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
-    APPLY_MIN_TREES,
-    APPLY_SIGMAS,
     REALIGN_MIN_M,
     REFRESH_BATCHES,
     REFRESH_RADIUS_M,
     HeadingEstimate,
+    applied_yaw,
     corrected,
     correction_of,
-    heading_of,
-    significant,
 )
 from edge.fusion.observation import (
     invalid_reason,
@@ -217,23 +214,17 @@ class TreeMap:
     def _heading_yaw(self, antenna_en: np.ndarray | None) -> tuple[float, list[int]]:
         """The correction this batch's readings are fused with (0 without an antenna): the
         :attr:`heading_applied` yaw, read anew every REFRESH_BATCHES batches from the confirmed
-        trees near the antenna where APPLY_MIN_TREES of them tell (0 where it is not
-        :func:`significant` at APPLY_SIGMAS; kept where fewer trees tell, as along a stretch
-        without trees or when split trees are merged: a heading bias is the rig's); and
-        the ids of the trees near the antenna moved to a changed correction (Track.realign),
-        the trees the next readings can be of (the others are moved when the vehicle is back
-        near them)."""
+        trees near the antenna (edge.fusion.heading_check.applied_yaw); and the ids of the trees
+        near the antenna moved to a changed correction (Track.realign), the trees the next
+        readings can be of (the others are moved when the vehicle is back near them)."""
         if antenna_en is None or not self.config.heading_correction:
             return 0.0, []
         realigned: list[int] = []
         if self.batches % REFRESH_BATCHES == 0:
             near = [self._tracks[i] for i in self._grid.within(
                 float(antenna_en[0]), float(antenna_en[1]), REFRESH_RADIUS_M)]
-            est = heading_of([t for t in near if t.status is TrackStatus.CONFIRMED])
-            applied = self.heading_applied
-            if est is not None and est.trees >= APPLY_MIN_TREES:
-                found = significant(est, self.heading_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
-                applied = est.yaw_rad if found else 0.0
+            applied = applied_yaw([t for t in near if t.status is TrackStatus.CONFIRMED],
+                                  self.heading_sigma_deg, self.heading_applied)
             for track in near:
                 if track.heading is not None and track.heading.n and np.abs(
                         track.heading.taken_off(applied)).max() > REALIGN_MIN_M:
