@@ -37,18 +37,16 @@ class TrackGrid:
 
     def near(self, east_m: float, north_m: float) -> list[int]:
         """Ids in the 3 x 3 cells around a point (every track within one cell size), sorted."""
-        cx, cy = self.cell(east_m, north_m)
-        found: list[int] = []
-        for dx in (-1, 0, 1):
-            for dy in (-1, 0, 1):
-                found.extend(self._cells.get((cx + dx, cy + dy), ()))
-        return sorted(found)
+        return self._around(east_m, north_m, 1)
 
     def within(self, east_m: float, north_m: float, radius_m: float) -> list[int]:
         """Ids in the cells that reach within ``radius_m`` of a point (a square of cells: a
         superset of the tracks within it), sorted."""
+        return self._around(east_m, north_m, math.ceil(radius_m / self.cell_m))
+
+    def _around(self, east_m: float, north_m: float, k: int) -> list[int]:
+        """Ids in the (2k + 1) x (2k + 1) cells centred on a point's cell, sorted."""
         cx, cy = self.cell(east_m, north_m)
-        k = math.ceil(radius_m / self.cell_m)
         found: list[int] = []
         for dx in range(-k, k + 1):
             for dy in range(-k, k + 1):

@@ -118,12 +118,10 @@ class HeadingSums:
         took off already."""
         return np.linalg.solve(self.sw, yaw_rad * self.swu - self.swtu)
 
-    def retake(self, yaw_rad: float) -> np.ndarray:
-        """Count every reading as fused with the correction ``yaw_rad`` instead of its own:
-        returns what to take off the fused position for that, (2,) m (:meth:`taken_off`)."""
-        shift = self.taken_off(yaw_rad)
+    def retake(self, yaw_rad: float) -> None:
+        """Count every reading as fused with the correction ``yaw_rad`` instead of its own
+        (once the fused position has been moved by :meth:`taken_off` of it)."""
         self.swtu = yaw_rad * self.swu
-        return shift
 
     def to_array(self) -> np.ndarray:
         """Every field as 15 doubles (the store's blob)."""
@@ -248,8 +246,7 @@ def applied_yaw(tracks: Iterable[Track], stated_sigma_deg: float | None, current
     est = heading_of(tracks)
     if est is None or est.trees < APPLY_MIN_TREES:
         return current_rad
-    found = significant(est, stated_sigma_deg, APPLY_SIGMAS, APPLY_MIN_TREES)
-    return est.yaw_rad if found else 0.0
+    return est.yaw_rad if significant(est, stated_sigma_deg, APPLY_SIGMAS) else 0.0
 
 
 def significant(estimate: HeadingEstimate, stated_sigma_deg: float | None,

@@ -32,15 +32,17 @@ from edge.fusion.history import History
 from edge.fusion.track import Track
 from edge.fusion.treemap import TreeMap
 
-SCHEMA_VERSION = "4"
-#: older schemas this edge upgrades in place (1: no drift moments, 2: no heading sums, 3: no
+#: what each schema added to the one before (schema k + 1 ran the first k): a store of an
+#: older schema is upgraded in place by the rest (1: no drift moments, 2: no heading sums, 3: no
 #: observation counts of the DBH sequence; missing moments and sums load as None, missing counts
 #: as one observation per entry)
-_ADD_DRIFT, _ADD_HEADING, _ADD_COUNTS = ("ALTER TABLE tracks ADD COLUMN drift BLOB",
-                                         "ALTER TABLE tracks ADD COLUMN heading BLOB",
-                                         "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB")
-_UPGRADES = {"1": (_ADD_DRIFT, _ADD_HEADING, _ADD_COUNTS), "2": (_ADD_HEADING, _ADD_COUNTS),
-             "3": (_ADD_COUNTS,)}
+_MIGRATIONS = (
+    "ALTER TABLE tracks ADD COLUMN drift BLOB",
+    "ALTER TABLE tracks ADD COLUMN heading BLOB",
+    "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB",
+)
+SCHEMA_VERSION = str(len(_MIGRATIONS) + 1)
+_UPGRADES = {str(k + 1): _MIGRATIONS[k:] for k in range(len(_MIGRATIONS))}
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);

@@ -44,7 +44,7 @@ from filterpy.kalman import update as kf_update
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.estimate import TrackStatus, TreeEstimate
-from edge.fusion.heading_check import HeadingEstimate, HeadingSums
+from edge.fusion.heading_check import REALIGN_MIN_M, HeadingEstimate, HeadingSums
 from edge.fusion.history import History
 from edge.fusion.observation import (
     observation_vector,
@@ -282,15 +282,20 @@ class Track:
         if self.status is TrackStatus.TENTATIVE and self.n_obs >= config.confirm_hits:
             self.status = TrackStatus.CONFIRMED
 
-    def realign(self, yaw_rad: float) -> None:
+    def realign(self, yaw_rad: float) -> bool:
         """Move the state to where it would be had every reading been fused with the heading
         correction ``yaw_rad`` (edge.fusion.heading_check ``corrected``), so that readings fused
-        with it are compared with the tree where they would put it. What :meth:`estimate`
-        reports does not change (it takes the same bias off either way)."""
+        with it are compared with the tree where they would put it; True when it moved (by
+        more than REALIGN_MIN_M). What :meth:`estimate` reports does not change (it takes the
+        same bias off either way)."""
         if self.heading is None or not self.heading.n:
-            return
-        shift = self.heading.retake(yaw_rad)
+            return False
+        shift = self.heading.taken_off(yaw_rad)
+        if np.abs(shift).max() <= REALIGN_MIN_M:
+            return False
+        self.heading.retake(yaw_rad)
         self._x = self._x - np.array([[shift[0]], [shift[1]], [0.0]])
+        return True
 
     def absorb(self, other: Track, config: FusionConfig) -> None:
         """Merge ``other`` (the same tree) into this track: the two filter states are fused as

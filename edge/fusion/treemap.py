@@ -51,7 +51,6 @@ from edge.fusion.drift import map_tau_s
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
-    REALIGN_MIN_M,
     REFRESH_BATCHES,
     REFRESH_RADIUS_M,
     HeadingEstimate,
@@ -226,9 +225,7 @@ class TreeMap:
             applied = applied_yaw([t for t in near if t.status is TrackStatus.CONFIRMED],
                                   self.heading_sigma_deg, self.heading_applied)
             for track in near:
-                if track.heading is not None and track.heading.n and np.abs(
-                        track.heading.taken_off(applied)).max() > REALIGN_MIN_M:
-                    track.realign(applied)
+                if track.realign(applied):
                     self._grid.put(track.track_id, track.x[0], track.x[1])
                     realigned.append(track.track_id)
             self.heading_applied = applied
