@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from edge.fusion import FusionConfig, TreeMap
-from edge.fusion.synthetic import forest, scans
+from edge.fusion.synthetic import T0_NS, forest, observation, scans
 from edge.measure.types import StemObservation
 
 CHI2_95_2DOF = 5.991464547107979
@@ -134,3 +134,56 @@ def test_coverage_holds_with_anisotropic_covariances_turning_as_the_vehicle_pass
     assert n == len(trees)
     assert 0.90 <= pos_cov <= 0.98, pos_cov
     assert 0.90 <= dbh_cov <= 0.98, dbh_cov
+
+
+def _outline_pass(split: bool, rng_seed: int = 7):
+    """400 stems passed at 1-12 m: each reading's DBH errs by the stem outline's harmonics k =
+    2..5 (tree phases uniform, sigmas OUTLINE_CM) seen from its view direction, a common 0.3 cm
+    and 1 cm of noise. ``split``: the readings say which part is the outline (else all of the
+    systematic sigma is declared common, as before the outline was split off). Returns the fused
+    trees' (distance from the path m, DBH error cm, sigma cm)."""
+    rng = np.random.default_rng(rng_seed)
+    outline_cm = np.array([1.0, 0.4, 0.3, 0.2])
+    k = np.arange(2, 6)
+    n_trees, common_cm, noise_cm, true_dbh = 400, 0.3, 1.0, 30.0
+    dist = rng.uniform(1.0, 12.0, n_trees)
+    phases = rng.uniform(0.0, 2 * np.pi, (n_trees, 4))
+    bias = rng.normal(0.0, common_cm, n_trees)
+    sigma_sys = float(np.hypot(common_cm, np.linalg.norm(outline_cm)))
+    treemap = TreeMap(FusionConfig())
+    for step, along in enumerate(np.linspace(-15.0, 15.0, 31)):
+        batch = []
+        for i in range(n_trees):
+            if np.hypot(along, dist[i]) > 15.0:
+                continue
+            view = float(np.arctan2(-along, dist[i]))  # azimuth, vehicle to stem (E, N)
+            err = (np.sqrt(2) * outline_cm * np.cos(k * (view - phases[i]))).sum()
+            batch.append(observation(
+                T0_NS + step * 500_000_000, 50.0 * i + rng.normal(0, 0.01), dist[i],
+                true_dbh + err + bias[i] + rng.normal(0.0, noise_cm),
+                sigma_pos_random_m=0.01, sigma_dbh_random_cm=noise_cm,
+                sigma_dbh_systematic_cm=sigma_sys, view_azimuth_rad=view,
+                sigma_dbh_outline_cm=tuple(outline_cm) if split else ()))
+        treemap.update(batch)
+    rows = [(dist[round(t.east_m / 50.0)], t.dbh_cm - true_dbh, t.sigma_dbh_cm)
+            for t in treemap.trees()]
+    assert len(rows) == n_trees
+    return np.array(rows)
+
+
+def test_the_outline_share_of_the_dbh_floor_averages_over_the_view_directions():
+    """A stem's outline errs from each side by its own amount: readings from around it average
+    that out (a stem 1 m from the path is seen over 170 degrees, 12 m over 100). Taken as common
+    to every reading, the near stems' intervals are far too wide; split off, they cover about
+    95 % at every distance."""
+    split, common = _outline_pass(True), _outline_pass(False)
+    assert np.array_equal(split[:, 1], common[:, 1])  # the same estimates, other sigmas
+    for rows, lo, hi in ((split, 0.93, 0.97), (common, 0.99, 1.0)):
+        near = rows[rows[:, 0] < 5.0]
+        cover = np.mean(np.abs(near[:, 1]) <= 1.96 * near[:, 2])
+        assert lo <= cover <= hi, cover
+    z = split[:, 1] / split[:, 2]
+    assert 0.93 <= np.mean(np.abs(z) <= 1.96) <= 0.97
+    for lo_m, hi_m in ((1, 5), (5, 9), (9, 12)):
+        part = z[(split[:, 0] >= lo_m) & (split[:, 0] < hi_m)]
+        assert 0.85 <= np.sqrt(np.mean(part**2)) <= 1.15, (lo_m, np.sqrt(np.mean(part**2)))

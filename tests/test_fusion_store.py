@@ -16,7 +16,7 @@ import pytest
 
 from edge.fusion import FusionConfig, TreeMap
 from edge.fusion.store import StoreError, TreeStore, remove_store
-from edge.fusion.synthetic import forest, scans
+from edge.fusion.synthetic import T0_NS, forest, observation, scans
 from edge.outputs.inventory import format_inventory, rows_from_trees
 
 REPO = Path(__file__).resolve().parents[1]
@@ -197,11 +197,12 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
         resumed.update(batch, cov)
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
-    # stores of schema 1 (no drift column), 2 (no heading sums) and 3 (no counts of the DBH
-    # sequence) open, upgraded; their tracks load without what they lacked, one observation to
-    # each entry of the sequence
-    for version, dropped in (("1", ("drift", "heading", "dbh_counts")),
-                             ("2", ("heading", "dbh_counts")), ("3", ("dbh_counts",))):
+    # stores of schema 1 (no drift column), 2 (no heading sums), 3 (no counts of the DBH
+    # sequence) and 4 (no outline sums) open, upgraded; their tracks load without what they
+    # lacked, one observation to each entry of the sequence, the whole DBH floor common
+    for version, dropped in (("1", ("drift", "heading", "dbh_counts", "dbh_outline")),
+                             ("2", ("heading", "dbh_counts", "dbh_outline")),
+                             ("3", ("dbh_counts", "dbh_outline")), ("4", ("dbh_outline",))):
         old = tmp_path / f"v{version}.sqlite"
         with TreeStore(old) as store:
             store.save_all(first)
@@ -216,7 +217,28 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
             assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
                        for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
+            assert all(not t.sys_outline_dbh.any() for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
-                               ).fetchone() == ("4",)
+                               ).fetchone() == ("5",)
+
+
+def test_outline_sums_round_trip_bit_for_bit(tmp_path):
+    """The outline harmonics' sums (complex) come back exactly, and so does the floor."""
+    rng = np.random.default_rng(3)
+    treemap = TreeMap()
+    for k in range(12):
+        treemap.update([
+            observation(T0_NS + k * 100_000_000, 1.0 + rng.normal(0, 0.02), 2.0, 30.0,
+                        sigma_dbh_systematic_cm=1.0, view_azimuth_rad=0.1 * k,
+                        sigma_dbh_outline_cm=(0.8, 0.2, 0.1, 0.05))])
+    db = tmp_path / "outline.sqlite"
+    with TreeStore(db) as store:
+        store.save_all(treemap)
+    with TreeStore(db) as store:
+        loaded = store.load()
+    (a,), (b,) = list(loaded.tracks()), list(treemap.tracks())
+    assert b.sys_outline_dbh.any()
+    assert np.array_equal(a.sys_outline_dbh, b.sys_outline_dbh)
+    assert np.array_equal(a.floor(), b.floor())

@@ -195,12 +195,13 @@ def test_candidate_disagreement_is_booked_where_its_parts_belong():
 def _fused_far_stem() -> tuple[float, float]:
     """Twenty readings of one stem (34 cm) 12 m away from about one place (the sensor moved 5 cm
     a reading; only the noise, azimuth phase and mixed pixels redrawn), fused: the tree's
-    systematic DBH floor (the part more readings do not shrink) and the readings' median
-    footprint term, cm."""
+    systematic DBH floor (the part more readings do not shrink) and the readings' footprint
+    term, cm, averaged with the filter's weights."""
+    from edge.fusion.observation import filter_noise
     from edge.fusion.treemap import TreeMap
 
     rng = np.random.default_rng(5)
-    tree_map, footprint = TreeMap(), []
+    tree_map, footprint, weights = TreeMap(), [], []
     for k in range(20):
         points, _ = synth_stem(rng, "circle", CLEAN, geometry_rng=np.random.default_rng(19),
                                range_m=12.0, lateral_m=0.05 * k)
@@ -208,18 +209,23 @@ def _fused_far_stem() -> tuple[float, float]:
         if isinstance(obs, StemObservation):
             tree_map.update([obs])
             footprint.append(obs.budget["footprint"])
+            weights.append(1.0 / filter_noise(obs)[2, 2])
     (track,) = tree_map.reported()
-    assert track.n_obs >= 15
-    return float(np.sqrt(track.floor()[2, 2])), float(np.median(footprint))
+    assert track.n_obs == len(footprint) >= 15
+    return float(np.sqrt(track.floor()[2, 2])), float(np.average(footprint, weights=weights))
 
 
 def test_the_footprint_widening_common_to_a_stems_readings_is_not_averaged_away(monkeypatch):
     """The beam footprint widens a far stem's silhouette alike in every reading from about one
     range: its common share is systematic, in the fused DBH's floor that more readings do not
-    shrink; booked all random (FOOTPRINT_COMMON = 0), twenty readings average it away."""
+    shrink; booked all random (FOOTPRINT_COMMON = 0), twenty readings average it away. The
+    filter weighs the readings alike both ways (its noise holds the footprint either way), so
+    the floor's common part, the weighted mean of sqrt(rest^2 + footprint^2), exceeds the one
+    without by at least the mean footprint in quadrature (Minkowski)."""
     floor, footprint = _fused_far_stem()
     assert footprint > 0.5  # cm at 12 m: w = (12.7 mm + 3 mrad x 12 m) / 2 on each side
     monkeypatch.setattr(unc, "FOOTPRINT_COMMON", 0.0)
     floor_random, footprint_random = _fused_far_stem()
     assert footprint_random == 0.0
-    assert floor**2 - floor_random**2 >= 0.8 * footprint**2, (floor, floor_random, footprint)
+    assert floor**2 - floor_random**2 >= footprint**2 * (1 - 1e-9), (floor, floor_random,
+                                                                    footprint)

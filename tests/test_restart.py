@@ -23,6 +23,7 @@ from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
 
 from edge.fusion.store import TreeStore
+from edge.fusion.synthetic import T0_NS, observation
 from edge.outputs.compare import compare_inventories, match_by_position
 from edge.outputs.inventory import read_inventory
 from edge.outputs.scene import ELLIPSE_95_D2, TOPIC_SITE_ORIGIN, TOPIC_TREES, TOPIC_TREES_GEO
@@ -249,3 +250,16 @@ def test_report_carries_the_time_alignment_check(reference):
     assert check["samples"] > 100 and check["configured_gnss_time_offset_s"] == 0.0
     if check["observable"]:  # the simulated stamps are right: no significant residual
         assert abs(check["offset_s"]) < 3 * check["sigma_s"] and not check["warning"]
+
+
+def test_an_observation_round_trips_through_the_checkpoint_log_exactly():
+    """The log keeps every field of an observation, its tuples as tuples."""
+    from edge.pipeline.checkpoint import observation_from_json, observation_json
+
+    obs = observation(T0_NS, 1.25, -3.5, 31.7, view_azimuth_rad=0.3,
+                      sigma_dbh_outline_cm=(0.7, 0.2, 0.1, 1 / 3))
+    back = observation_from_json(observation_json(obs))
+    assert back.sigma_dbh_outline_cm == obs.sigma_dbh_outline_cm
+    assert back.view_azimuth_rad == obs.view_azimuth_rad
+    assert np.array_equal(back.cov_en_random, obs.cov_en_random)
+    assert observation_json(back) == observation_json(obs)

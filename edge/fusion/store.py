@@ -34,12 +34,14 @@ from edge.fusion.treemap import TreeMap
 
 #: what each schema added to the one before (schema k + 1 ran the first k): a store of an
 #: older schema is upgraded in place by the rest (1: no drift moments, 2: no heading sums, 3: no
-#: observation counts of the DBH sequence; missing moments and sums load as None, missing counts
-#: as one observation per entry)
+#: observation counts of the DBH sequence, 4: no outline sums; missing moments and sums load as
+#: None, missing counts as one observation per entry, missing outline sums as zeros: the whole
+#: systematic DBH sigma common, as those schemas fused it)
 _MIGRATIONS = (
     "ALTER TABLE tracks ADD COLUMN drift BLOB",
     "ALTER TABLE tracks ADD COLUMN heading BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB",
+    "ALTER TABLE tracks ADD COLUMN dbh_outline BLOB",
 )
 SCHEMA_VERSION = str(len(_MIGRATIONS) + 1)
 _UPGRADES = {str(k + 1): _MIGRATIONS[k:] for k in range(len(_MIGRATIONS))}
@@ -65,16 +67,18 @@ CREATE TABLE IF NOT EXISTS tracks (
     units TEXT NOT NULL,
     drift BLOB,
     heading BLOB,
-    dbh_counts BLOB
+    dbh_counts BLOB,
+    dbh_outline BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
 
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
-    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts"
+    "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts, "
+    "dbh_outline"
 )
-_N_COLUMNS = 19
+_N_COLUMNS = 20
 
 
 class StoreError(InputError):
@@ -107,6 +111,7 @@ def _row(track: Track) -> tuple:
         None if track.drift is None else _drift_bytes(track.drift),
         None if track.heading is None else _f64(track.heading.to_array()),
         _f64(h.counts),
+        _f64(track.sys_outline_dbh.view(np.float64)),  # (real, imag) pairs
     )
 
 
@@ -158,6 +163,7 @@ def _track(row: tuple) -> Track:
         drift,
         heading,
         counts,
+        outline,
     ) = row
     return Track(
         int(tid),
@@ -179,6 +185,8 @@ def _track(row: tuple) -> Track:
         drift=_drift(drift),
         heading=None if heading is None else HeadingSums.from_array(
             np.frombuffer(heading, dtype="<f8")),
+        sys_outline_dbh=None if outline is None else np.frombuffer(outline, dtype="<f8").view(
+            np.complex128),
     )
 
 

@@ -40,8 +40,11 @@ def observation(
     sigma_dbh_systematic_cm: float = 0.5,
     based_on: str = "circle+extreme",
     source: str = "lidar",
+    view_azimuth_rad: float = 0.0,
+    sigma_dbh_outline_cm: tuple[float, ...] = (),
 ) -> StemObservation:
-    """One StemObservation with isotropic position covariances of the given sigmas."""
+    """One StemObservation with isotropic position covariances of the given sigmas (the outline
+    share of the systematic DBH sigma as StemObservation has it)."""
     return StemObservation(
         t_ns=int(t_ns),
         east_m=float(east_m),
@@ -57,6 +60,8 @@ def observation(
         range_m=4.0,
         based_on=based_on,
         source=source,
+        view_azimuth_rad=float(view_azimuth_rad),
+        sigma_dbh_outline_cm=tuple(float(v) for v in sigma_dbh_outline_cm),
     )
 
 

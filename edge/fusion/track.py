@@ -11,8 +11,9 @@ uncorrelated.
 - A Kalman filter (filterpy's ``predict`` and ``update``; the track keeps only x and P) with
   F = I (a stem does not move) and a small process noise
   Q = diag(qp^2, qp^2, qd^2) * dt (``process_sigma_*`` per sqrt(second) of observation time) is
-  updated with the RANDOM covariances only: its covariance P is the error of averaging e_i, which
-  shrinks about as 1/n.
+  updated with the RANDOM covariances (edge.fusion.observation.filter_noise: in the DBH also the
+  footprint's widening, which weighs a far reading down): its covariance P is the error of
+  averaging e_i, which shrinks about as 1/n.
 - The SYSTEMATIC part is not averaged down. Observation i's systematic error is b_i = S_i^(1/2) xi
   with one xi common to the tree (fully correlated, each scan with its own size S_i), so the
   filter's weighted mean carries sum(w_i b_i) / sum(w_i), of covariance M M^T with M = sum(w_i
@@ -22,6 +23,10 @@ uncorrelated.
   the weighted mean of the S_i (Jensen), to which it is equal when every scan has the same S.
 - The reported covariance is P + M M^T: a floor that 50 correlated observations do not shrink by
   sqrt(50).
+- Except for the stem outline's harmonics in the DBH (edge.fusion.observation
+  dbh_systematic_parts): harmonic k errs as cos(k (view - phase)), so the weighted mean's
+  variance is |sum_i w_i sigma_ik exp(i k view_i)|^2 / (sum w_i)^2 (``sys_outline_dbh``), the
+  rest of the DBH floor as above. On eight simulated drives: z rms 0.59 -> 0.96 within 4 m.
 - Except for the GNSS bias, which is not constant but drifts (edge.fusion.drift): when the tree
   map is given each batch's GNSS-bias covariance C, the track also keeps ``drift`` moments, and
   with the map's correlation time tau the floor's GNSS share is K(tau) C_bar instead of C_bar
@@ -47,14 +52,16 @@ from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.heading_check import REALIGN_MIN_M, HeadingEstimate, HeadingSums
 from edge.fusion.history import History
 from edge.fusion.observation import (
+    dbh_systematic_parts,
+    filter_noise,
     observation_vector,
     psd_clip,
-    random_covariance,
     sqrtm_psd,
     systematic_covariance,
 )
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
+from edge.measure.uncertainty import SHAPE_HARMONICS
 
 _NS = 1_000_000_000
 #: the static model's transition and the direct observation of the state
@@ -93,6 +100,7 @@ class Track:
         units: tuple[str, ...],
         drift: DriftMoments | None = None,
         heading: HeadingSums | None = None,
+        sys_outline_dbh: np.ndarray | None = None,
     ) -> None:
         self.track_id = track_id
         #: filter state (3, 1) and its covariance (3, 3), random part only
@@ -106,6 +114,9 @@ class Track:
         self.sys_sum_pos = np.asarray(sys_sum_pos, dtype=np.float64).reshape(2, 2).copy()
         self.sys_w_dbh = sys_w_dbh
         self.sys_sum_dbh = sys_sum_dbh
+        #: (4,) complex: sum of w_i times the outline phasors (observation.dbh_systematic_parts)
+        self.sys_outline_dbh = (np.zeros(len(SHAPE_HARMONICS), complex) if sys_outline_dbh is None
+                                else np.asarray(sys_outline_dbh, complex).copy())
         #: the observations' times, DBH and random sigmas (bounded: edge.fusion.history)
         self.history = history
         self.based_on = based_on
@@ -134,9 +145,10 @@ class Track:
         antenna_en: the GNSS antenna's (E, N) m then, for the heading check (None: unknown);
         yaw_rad: the heading correction the observation comes with (edge.fusion.heading_check
         ``corrected``)."""
-        r = random_covariance(obs)
+        r = filter_noise(obs)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
+        common, outline = dbh_systematic_parts(obs)
         drift = None
         if gnss_bias_cov_en is not None:
             drift = DriftMoments.first(observation_vector(obs), r[:2, :2],
@@ -152,12 +164,13 @@ class Track:
             sys_w_pos=w_pos,
             sys_sum_pos=w_pos * sqrtm_psd(s[:2, :2]),
             sys_w_dbh=w_dbh,
-            sys_sum_dbh=w_dbh * math.sqrt(s[2, 2]),
+            sys_sum_dbh=w_dbh * common,
             history=History.first(obs.t_ns, obs.dbh_cm, obs.sigma_dbh_random_cm),
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
             drift=drift,
             heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en, yaw_rad),
+            sys_outline_dbh=w_dbh * outline,
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -174,11 +187,13 @@ class Track:
     @property
     def s_systematic(self) -> np.ndarray:
         """(3, 3) systematic floor with the GNSS bias taken as constant: M M^T for M the
-        information-weighted mean of the observations' systematic square roots (module doc)."""
+        information-weighted mean of the observations' systematic square roots, the outline's
+        DBH share averaged over the view directions (module doc)."""
         s = np.zeros((3, 3))
         m = self.sys_sum_pos / self.sys_w_pos
         s[:2, :2] = m @ m.T
-        s[2, 2] = (self.sys_sum_dbh / self.sys_w_dbh) ** 2
+        outline = self.sys_outline_dbh
+        s[2, 2] = (self.sys_sum_dbh**2 + float(np.vdot(outline, outline).real)) / self.sys_w_dbh**2
         return s
 
     def gnss_average_factor(self, gnss_tau_s: float) -> float:
@@ -255,14 +270,16 @@ class Track:
         antenna_en, yaw_rad: see :meth:`start`; a track started without a GNSS-bias covariance
         keeps no drift moments)."""
         x, p = kf_predict(self._x, self._p, F=_EYE3, Q=self.process_noise(obs.t_ns, config))
-        r = random_covariance(obs)
+        r = filter_noise(obs)
         self._x, self._p = kf_update(x, p, observation_vector(obs), R=r, H=_EYE3)
         s = systematic_covariance(obs)
         w_pos, w_dbh = _weights(r)
         self.sys_w_pos += w_pos
         self.sys_sum_pos = self.sys_sum_pos + w_pos * sqrtm_psd(s[:2, :2])
         self.sys_w_dbh += w_dbh
-        self.sys_sum_dbh += w_dbh * math.sqrt(s[2, 2])
+        common, outline = dbh_systematic_parts(obs)
+        self.sys_sum_dbh += w_dbh * common
+        self.sys_outline_dbh = self.sys_outline_dbh + w_dbh * outline
         if self.drift is not None:
             if gnss_bias_cov_en is None:
                 self.drift = None  # an observation of unknown GNSS bias: back to the full floor
@@ -311,6 +328,7 @@ class Track:
         self.sys_sum_pos = self.sys_sum_pos + other.sys_sum_pos
         self.sys_w_dbh += other.sys_w_dbh
         self.sys_sum_dbh += other.sys_sum_dbh
+        self.sys_outline_dbh = self.sys_outline_dbh + other.sys_outline_dbh
         if self.drift is not None and other.drift is not None:
             self.drift.merge(other.drift)
         else:

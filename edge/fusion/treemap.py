@@ -59,9 +59,9 @@ from edge.fusion.heading_check import (
     correction_of,
 )
 from edge.fusion.observation import (
+    filter_noise,
     invalid_reason,
     observation_vector,
-    random_covariance,
     systematic_covariance,
 )
 from edge.fusion.overlap import shadowed_ids
@@ -258,7 +258,7 @@ class TreeMap:
             [
                 t.p_random
                 + t.process_noise(o.t_ns, self.config)
-                + random_covariance(o)
+                + filter_noise(o)
                 + t.innovation_systematic(
                     systematic_covariance(o),
                     o.t_ns,

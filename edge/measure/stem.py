@@ -237,15 +237,17 @@ def measure_stem(
     names = [c.name for c in candidates]
     dbh = np.array([c.dbh_cm for c in candidates])
     ref = median(dbh)  # shape sigmas scale with the stem, not with a wild candidate
-    rel: dict[tuple[str, str], float] = {}
+    rel: dict[tuple[str, str], np.ndarray] = {}  # (4,) per outline harmonic
     kinds = {c.kind for c in candidates}
     for ka in kinds:
-        for kb in kinds:  # shape_rel_cov is symmetric in the kinds: each pair once
+        for kb in kinds:  # shape_rel_terms is symmetric in the kinds: each pair once
             if (kb, ka) not in rel:
-                rel[ka, kb] = rel[kb, ka] = unc.shape_rel_cov(ka, kb, arc,
-                                                              cfg.shape_harmonic_rms)
-    c_shape = ref**2 * (np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates])
-                        + np.diag([c.excess_rel**2 for c in candidates]))
+                rel[ka, kb] = rel[kb, ka] = unc.shape_rel_terms(ka, kb, arc,
+                                                                cfg.shape_harmonic_rms)
+    # (K, C, C): each outline harmonic's covariance of the candidates' shape errors, cm^2
+    c_outline = ref**2 * np.moveaxis(
+        np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates]), -1, 0)
+    c_shape = c_outline.sum(axis=0) + ref**2 * np.diag([c.excess_rel**2 for c in candidates])
     # noise: circle and slices use disjoint points; the extreme points share theirs and the
     # azimuth sampling with both, counted as fully correlated (conservative)
     s_noise = np.sqrt([c.var_lidar + c.var_fit + c.var_edge for c in candidates])
@@ -286,6 +288,7 @@ def measure_stem(
     var["fit"] = float((w * s_fit) @ corr @ (w * s_fit))
     shape_sub = c_shape[np.ix_(idx, idx)]
     var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
+    outline_var = np.einsum("i,kij,j->k", w, c_outline[:, idx][:, :, idx], w)
     # candidates that agree less well than their sigmas say are evidence of a model discrepancy
     # beyond the prior (PDG scale factor S^2 = chi2 / dof where > 1). S^2 scales the whole
     # combination's covariance w^T (C_noise + C_shape) w, so its excess is shared the same way:
@@ -386,4 +389,6 @@ def measure_stem(
         position_budget={s: float(np.sqrt(max(cov[s].trace(), 0.0) / 2)) for s in unc.STAGES},
         features=features,
         source=points.source,
+        view_azimuth_rad=features["view_azimuth_rad"],
+        sigma_dbh_outline_cm=tuple(float(v) for v in np.sqrt(np.clip(outline_var, 0.0, None))),
     )

@@ -73,6 +73,13 @@ class StemObservation:
     features: dict[str, float] = field(default_factory=dict)
     """Observation features for the residual model (arc, n, range, residual rms, view angle...)."""
     source: str = "lidar"  # "camera" | "lidar"
+    view_azimuth_rad: float = 0.0
+    """Direction of the line of sight, sensor to stem centre (rad, from north towards east)."""
+    sigma_dbh_outline_cm: tuple[float, ...] = ()
+    """The outline harmonics' share of sigma_dbh_systematic_cm (cm, one per harmonic k of
+    edge.measure.uncertainty.SHAPE_HARMONICS; empty: none). Harmonic k's error goes as
+    cos(k (view_azimuth_rad - phase)): common to readings from one direction, averaged by
+    readings from around the stem (edge.fusion.track)."""
 
     @property
     def cov_en(self) -> np.ndarray:

@@ -3,16 +3,17 @@
 Stages (the names of StemObservation.budget / position_budget):
 - lidar: range and beam-angle noise and azimuth quantisation propagated through each candidate
   (circle: sandwich covariance of the per-point sigmas; extreme: the silhouette-angle algebra).
-- footprint: the part common to a stem's readings of the beam footprint's widening of its
-  silhouette sides (edge samples off the surface, the extreme points' edges: a return fires while
-  any part of the footprint clips the stem; DBH only, its share of the centre stays in lidar). The
-  widening lies in [0, w] and is corrected by its midpoint; each reading books the largest
-  variance a distribution on that interval can have, w^2 / 4. Of it, FOOTPRINT_COMMON = 1/3 (a
-  uniform distribution's w^2 / 12) is taken as common to the readings (the same physics at about
-  the same range), the rest as varying with what lies behind each edge as the vehicle passes
-  (lidar). All of it random averaged away over the 40-60 readings of a far stem: on eight
-  simulated drives the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma (95 %
-  coverage 0.74); with this share 1.20x (0.89), over all 185 stems within 15 m 0.908 -> 0.957.
+- footprint: the beam footprint's widening of a stem's silhouette sides (edge samples off the
+  surface, the extreme points' edges: a return fires while any part of the footprint clips the
+  stem; DBH only, its share of the centre stays in lidar). The widening lies in [0, w] and is
+  corrected by its midpoint; each reading books the largest variance a distribution on that
+  interval can have, w^2 / 4, all of it systematic (FOOTPRINT_COMMON = 1): how much of the
+  footprint has to clip the stem before the return fires is a matter of the sensor's detection
+  threshold, the bark's reflectivity and the range, which a stem's readings share. Booked as
+  random it was averaged away over the 40-60 readings of a far stem (on eight simulated drives
+  the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma, 95 % coverage 0.74);
+  with a uniform's w^2 / 12 common (the last version) 1.20x (0.89); all of it common, with the
+  outline averaged over the view directions (shape), 1.11x (0.91).
 - fit: the residual scatter beyond that noise (mixed pixels, bark, clutter kept by the robust loss),
   i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero; plus the noise share of the
   candidates' disagreement beyond their sigmas (the PDG scale factor, see shape).
@@ -23,11 +24,15 @@ Stages (the names of StemObservation.budget / position_budget):
   (SHAPE_CC, SHAPE_CX, SHAPE_XX, computed by shape_moment_tables()) give the covariance of the
   candidates' shape errors for prior rms amplitudes a_k of real stems (config; default 0.05
   ovality, i.e. diameter ratios around 1.1, and 0.015 / 0.015 / 0.01 for 3..5 lobes).
+  That outline part is booked per harmonic as well (StemObservation.sigma_dbh_outline_cm,
+  shape_rel_terms): harmonic k's error goes as cos(k (view - phi_k)) with the view direction, so
+  the fusion averages it over the directions a stem was seen from (edge.fusion.track) instead of
+  taking it as one error common to every reading.
   Added to it: the evidence of the data, a coherent outline deviation of rms e (the residual rms
   beyond noise, significance-thresholded) moves a fitted circle's radius by about e, and the
   taper times the ground-height sigma; and the shape share of the candidates' disagreement
   beyond their sigmas (S^2 = chi2 / dof > 1 scales w^T (C_noise + C_shape) w: the excess is split
-  between fit and shape in the proportion of those two parts).
+  between fit and shape in the proportion of those two parts). These stay common to every reading.
 - extrinsic: rig calibration: lever-arm sigmas and the yaw sigma times the stem's range across the
   line of sight, roll/pitch times the height difference; DBH only through the height error (taper).
 - segmentation: sigma_DBH = seg_dbh_gain x (1 - IoU) x DBH and sigma_pos = seg_pos_gain x (1 -
@@ -39,7 +44,8 @@ Stages (the names of StemObservation.budget / position_budget):
 - correction: the Corrector's own sigma (0 for the identity).
 
 Random between scans: lidar, fit, segmentation, the non-bias part of pose. Systematic (common to all
-scans of a tree): footprint, shape, extrinsic, pose bias and heading, correction.
+scans of a tree): footprint, shape, extrinsic, pose bias and heading, correction; shape's outline
+harmonics common to the scans from one view direction only.
 """
 
 from __future__ import annotations
@@ -59,15 +65,18 @@ __all__ = [
     "segmentation_terms",
     "shape_moment_tables",
     "shape_rel_cov",
+    "shape_rel_terms",
     "view_cov",
 ]
 
 #: the share of the footprint widening's variance common to a stem's readings (module doc)
-FOOTPRINT_COMMON = 1.0 / 3.0
+FOOTPRINT_COMMON = 1.0
 
 STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "pose", "fit", "shape",
           "correction")
 
+#: the outline harmonics k of the shape prior (config shape_harmonic_rms) and of the tables' columns
+SHAPE_HARMONICS = (2, 3, 4, 5)
 SHAPE_ARCS_DEG = np.array([60, 90, 120, 150, 180, 240, 300, 360], float)
 # Second moments over view directions, per unit relative amplitude of harmonic k = 2, 3, 4, 5
 # (columns) and arc (rows), of the relative radius errors of a circle fitted to the visible arc
@@ -128,15 +137,22 @@ def _interp(table: np.ndarray, arc_deg: float) -> np.ndarray:
     return np.array([np.interp(arc, SHAPE_ARCS_DEG, table[:, j]) for j in range(4)])
 
 
-def shape_rel_cov(kind_a: str, kind_b: str, arc_deg: float, harmonic_rms) -> float:
-    """Covariance of the relative (of the radius) shape errors of two candidates of the kinds
-    "circle" (a circle fitted to the visible arc; slices are circles too) or "extreme"."""
+def shape_rel_terms(kind_a: str, kind_b: str, arc_deg: float, harmonic_rms) -> np.ndarray:
+    """(4,) covariance, per outline harmonic k of SHAPE_HARMONICS, of the relative (of the
+    radius) shape errors of two candidates of the kinds "circle" (a circle fitted to the visible
+    arc; slices are circles too) or "extreme"."""
     tau2 = np.asarray(harmonic_rms, float) ** 2
     if kind_a == kind_b == "extreme":
-        return float(tau2 @ SHAPE_XX)
+        return tau2 * SHAPE_XX
     if "extreme" in (kind_a, kind_b):
-        return float(tau2 @ _interp(SHAPE_CX, arc_deg))
-    return float(tau2 @ _interp(SHAPE_CC, arc_deg))
+        return tau2 * _interp(SHAPE_CX, arc_deg)
+    return tau2 * _interp(SHAPE_CC, arc_deg)
+
+
+def shape_rel_cov(kind_a: str, kind_b: str, arc_deg: float, harmonic_rms) -> float:
+    """Covariance of the relative shape errors of two candidates: shape_rel_terms summed over
+    the harmonics."""
+    return float(shape_rel_terms(kind_a, kind_b, arc_deg, harmonic_rms).sum())
 
 
 def excess_residual_m(residual_rms_m: float, nominal_rms_m: float, dof: float) -> float:

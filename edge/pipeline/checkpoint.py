@@ -95,6 +95,8 @@ def observation_from_json(text: str) -> StemObservation:
     for k, v in d.items():
         if isinstance(v, dict) and set(v) == {"ndarray"}:
             d[k] = np.asarray(v["ndarray"], dtype=np.float64)
+        elif isinstance(v, list):  # a tuple field
+            d[k] = tuple(v)
     return StemObservation(**d)
 
 
