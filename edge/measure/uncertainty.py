@@ -13,7 +13,7 @@ Stages (the names of StemObservation.budget / position_budget):
   random it was averaged away over the 40-60 readings of a far stem (on eight simulated drives
   the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma, 95 % coverage 0.74);
   with a uniform's w^2 / 12 common (the last version) 1.20x (0.89); all of it common, with the
-  outline averaged over the view directions (shape), 1.11x (0.91).
+  outline averaged over the view directions (shape), 1.12x (0.91).
 - fit: the residual scatter beyond that noise (mixed pixels, bark, clutter kept by the robust loss),
   i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero; plus the noise share of the
   candidates' disagreement beyond their sigmas (the PDG scale factor, see shape).
