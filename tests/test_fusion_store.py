@@ -217,7 +217,7 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
             assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
                        for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
-            assert all(not t.sys_outline_dbh.any() for t in upgraded.tracks())
+            assert all(not t.floor_sums.outline_dbh.any() for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
@@ -239,6 +239,6 @@ def test_outline_sums_round_trip_bit_for_bit(tmp_path):
     with TreeStore(db) as store:
         loaded = store.load()
     (a,), (b,) = list(loaded.tracks()), list(treemap.tracks())
-    assert b.sys_outline_dbh.any()
-    assert np.array_equal(a.sys_outline_dbh, b.sys_outline_dbh)
+    assert b.floor_sums.outline_dbh.any()
+    assert np.array_equal(a.floor_sums.outline_dbh, b.floor_sums.outline_dbh)
     assert np.array_equal(a.floor(), b.floor())

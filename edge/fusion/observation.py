@@ -1,6 +1,6 @@
 """A stem observation as the fusion sees it: whether it can be fused, its (east m, north m,
-dbh cm) vector, its noise in the filter and its systematic covariance (the outline's share
-split off), and the (2, 2) matrix helpers the systematic floor uses."""
+dbh cm) vector, its noise in the filter and its systematic covariance, and the (2, 2) matrix
+helpers the systematic floor uses."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import math
 import numpy as np
 
 from edge.measure.types import StemObservation
-from edge.measure.uncertainty import SHAPE_HARMONICS
 
 
 def invalid_reason(obs: StemObservation) -> str | None:
@@ -64,20 +63,6 @@ def systematic_covariance(obs: StemObservation) -> np.ndarray:
     cov[:2, :2] = np.asarray(obs.cov_en_systematic, dtype=np.float64)
     cov[2, 2] = obs.sigma_dbh_systematic_cm**2
     return cov
-
-
-def dbh_systematic_parts(obs: StemObservation) -> tuple[float, np.ndarray]:
-    """An observation's systematic DBH sigma split in two (cm): the part common to every reading
-    of the tree, and the outline harmonics' (StemObservation.sigma_dbh_outline_cm) as (4,)
-    phasors sigma_k exp(i k view_azimuth) (zeros where the observation has none). Harmonic k errs
-    by sigma_k sqrt(2) cos(k (view - phi_k)) with phi_k the tree's own, unknown (uniform) phase,
-    so a weighted mean of readings errs by a variance of |sum_i w_i phasor_ik|^2 / (sum w_i)^2:
-    sigma_k^2 for readings from one direction, nearly nothing for readings from all around
-    (edge.fusion.track keeps the sums)."""
-    outline = np.zeros(len(SHAPE_HARMONICS))
-    outline[:len(obs.sigma_dbh_outline_cm)] = obs.sigma_dbh_outline_cm
-    common = math.sqrt(max(obs.sigma_dbh_systematic_cm**2 - float(outline @ outline), 0.0))
-    return common, outline * np.exp(1j * np.asarray(SHAPE_HARMONICS) * obs.view_azimuth_rad)
 
 
 def sqrtm_psd(cov: np.ndarray) -> np.ndarray:

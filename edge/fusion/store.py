@@ -27,6 +27,7 @@ from edge.errors import InputError
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments
 from edge.fusion.estimate import TrackStatus
+from edge.fusion.floor import FloorSums
 from edge.fusion.heading_check import HeadingSums
 from edge.fusion.history import History
 from edge.fusion.track import Track
@@ -99,10 +100,10 @@ def _row(track: Track) -> tuple:
         track.last_seen_ns,
         _f64(track.x),
         _f64(track.p_random),
-        float(track.sys_w_pos),
-        _f64(track.sys_sum_pos),
-        float(track.sys_w_dbh),
-        float(track.sys_sum_dbh),
+        float(track.floor_sums.w_pos),
+        _f64(track.floor_sums.sum_pos),
+        float(track.floor_sums.w_dbh),
+        float(track.floor_sums.sum_dbh),
         np.ascontiguousarray(h.t_ns, dtype="<i8").tobytes(),
         _f64(h.values_cm),
         _f64(h.sigmas_cm),
@@ -111,7 +112,7 @@ def _row(track: Track) -> tuple:
         None if track.drift is None else _drift_bytes(track.drift),
         None if track.heading is None else _f64(track.heading.to_array()),
         _f64(h.counts),
-        _f64(track.sys_outline_dbh.view(np.float64)),  # (real, imag) pairs
+        _f64(track.floor_sums.outline_dbh.view(np.float64)),  # (real, imag) pairs
     )
 
 
@@ -165,6 +166,10 @@ def _track(row: tuple) -> Track:
         counts,
         outline,
     ) = row
+    floor_sums = FloorSums(float(w_pos), np.frombuffer(s_pos, dtype="<f8").reshape(2, 2).copy(),
+                           float(w_dbh), float(s_dbh))
+    if outline is not None:  # (real, imag) pairs
+        floor_sums.outline_dbh = np.frombuffer(outline, dtype="<f8").view(np.complex128).copy()
     return Track(
         int(tid),
         np.frombuffer(x, dtype="<f8"),
@@ -173,10 +178,7 @@ def _track(row: tuple) -> Track:
         n_obs=int(n_obs),
         first_seen_ns=int(first),
         last_seen_ns=int(last),
-        sys_w_pos=float(w_pos),
-        sys_sum_pos=np.frombuffer(s_pos, dtype="<f8").reshape(2, 2),
-        sys_w_dbh=float(w_dbh),
-        sys_sum_dbh=float(s_dbh),
+        floor_sums=floor_sums,
         history=History(np.frombuffer(t, dtype="<i8"), np.frombuffer(v, dtype="<f8"),
                         np.frombuffer(sg, dtype="<f8"),
                         None if counts is None else np.frombuffer(counts, dtype="<f8")),
@@ -185,8 +187,6 @@ def _track(row: tuple) -> Track:
         drift=_drift(drift),
         heading=None if heading is None else HeadingSums.from_array(
             np.frombuffer(heading, dtype="<f8")),
-        sys_outline_dbh=None if outline is None else np.frombuffer(outline, dtype="<f8").view(
-            np.complex128),
     )
 
 

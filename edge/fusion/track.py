@@ -14,19 +14,11 @@ uncorrelated.
   updated with the RANDOM covariances (edge.fusion.observation.filter_noise: in the DBH also the
   footprint's widening, which weighs a far reading down): its covariance P is the error of
   averaging e_i, which shrinks about as 1/n.
-- The SYSTEMATIC part is not averaged down. Observation i's systematic error is b_i = S_i^(1/2) xi
-  with one xi common to the tree (fully correlated, each scan with its own size S_i), so the
-  filter's weighted mean carries sum(w_i b_i) / sum(w_i), of covariance M M^T with M = sum(w_i
-  S_i^(1/2)) / sum(w_i) (symmetric square roots; for DBH the weighted mean of the sigmas,
-  squared), w_i = 1 / (trace of the random position covariance / 2) for position and w_i = 1 /
-  sigma_random_dbh^2 for DBH (the weights the filter gives the observations). M M^T is at most
-  the weighted mean of the S_i (Jensen), to which it is equal when every scan has the same S.
+- The SYSTEMATIC part is not averaged down: the floor M M^T of edge.fusion.floor (the weighted
+  mean of the observations' systematic square roots; the stem outline's DBH share averaged over
+  the view directions).
 - The reported covariance is P + M M^T: a floor that 50 correlated observations do not shrink by
   sqrt(50).
-- Except for the stem outline's harmonics in the DBH (edge.fusion.observation
-  dbh_systematic_parts): harmonic k errs as cos(k (view - phase)), so the weighted mean's
-  variance is |sum_i w_i sigma_ik exp(i k view_i)|^2 / (sum w_i)^2 (``sys_outline_dbh``), the
-  rest of the DBH floor as above. On eight simulated drives: z rms 0.59 -> 0.96 within 4 m.
 - Except for the GNSS bias, which is not constant but drifts (edge.fusion.drift): when the tree
   map is given each batch's GNSS-bias covariance C, the track also keeps ``drift`` moments, and
   with the map's correlation time tau the floor's GNSS share is K(tau) C_bar instead of C_bar
@@ -49,36 +41,27 @@ from filterpy.kalman import update as kf_update
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.estimate import TrackStatus, TreeEstimate
+from edge.fusion.floor import FloorSums
 from edge.fusion.heading_check import REALIGN_MIN_M, HeadingEstimate, HeadingSums
 from edge.fusion.history import History
 from edge.fusion.observation import (
-    dbh_systematic_parts,
     filter_noise,
     observation_vector,
     psd_clip,
-    sqrtm_psd,
     systematic_covariance,
 )
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
-from edge.measure.uncertainty import SHAPE_HARMONICS
 
 _NS = 1_000_000_000
 #: the static model's transition and the direct observation of the state
 _EYE3 = np.eye(3)
 
 
-def _weights(r: np.ndarray) -> tuple[float, float]:
-    """Scalar information weights (position, dbh) of a (3, 3) random covariance."""
-    pos_var = max(float(np.trace(r[:2, :2])) / 2.0, 1e-12)
-    dbh_var = max(float(r[2, 2]), 1e-12)
-    return 1.0 / pos_var, 1.0 / dbh_var
-
-
 class Track:
     """A tree hypothesis: Kalman state, systematic floor, lifecycle, DBH sequence, provenance.
 
-    Build it with :meth:`start` from a first observation, or :meth:`from_state` from a stored one.
+    Build it with :meth:`start` from a first observation, or the constructor from a stored one.
     """
 
     def __init__(
@@ -91,16 +74,12 @@ class Track:
         n_obs: int,
         first_seen_ns: int,
         last_seen_ns: int,
-        sys_w_pos: float,
-        sys_sum_pos: np.ndarray,
-        sys_w_dbh: float,
-        sys_sum_dbh: float,
+        floor_sums: FloorSums,
         history: History,
         based_on: tuple[str, ...],
         units: tuple[str, ...],
         drift: DriftMoments | None = None,
         heading: HeadingSums | None = None,
-        sys_outline_dbh: np.ndarray | None = None,
     ) -> None:
         self.track_id = track_id
         #: filter state (3, 1) and its covariance (3, 3), random part only
@@ -110,13 +89,8 @@ class Track:
         self.n_obs = n_obs
         self.first_seen_ns = first_seen_ns
         self.last_seen_ns = last_seen_ns
-        self.sys_w_pos = sys_w_pos
-        self.sys_sum_pos = np.asarray(sys_sum_pos, dtype=np.float64).reshape(2, 2).copy()
-        self.sys_w_dbh = sys_w_dbh
-        self.sys_sum_dbh = sys_sum_dbh
-        #: (4,) complex: sum of w_i times the outline phasors (observation.dbh_systematic_parts)
-        self.sys_outline_dbh = (np.zeros(len(SHAPE_HARMONICS), complex) if sys_outline_dbh is None
-                                else np.asarray(sys_outline_dbh, complex).copy())
+        #: the systematic floor's running sums (edge.fusion.floor)
+        self.floor_sums = floor_sums
         #: the observations' times, DBH and random sigmas (bounded: edge.fusion.history)
         self.history = history
         self.based_on = based_on
@@ -147,8 +121,8 @@ class Track:
         ``corrected``)."""
         r = filter_noise(obs)
         s = systematic_covariance(obs)
-        w_pos, w_dbh = _weights(r)
-        common, outline = dbh_systematic_parts(obs)
+        floor_sums = FloorSums()
+        floor_sums.add(obs, r, s)
         drift = None
         if gnss_bias_cov_en is not None:
             drift = DriftMoments.first(observation_vector(obs), r[:2, :2],
@@ -161,16 +135,12 @@ class Track:
             n_obs=1,
             first_seen_ns=obs.t_ns,
             last_seen_ns=obs.t_ns,
-            sys_w_pos=w_pos,
-            sys_sum_pos=w_pos * sqrtm_psd(s[:2, :2]),
-            sys_w_dbh=w_dbh,
-            sys_sum_dbh=w_dbh * common,
+            floor_sums=floor_sums,
             history=History.first(obs.t_ns, obs.dbh_cm, obs.sigma_dbh_random_cm),
             based_on=_tokens(obs.based_on, obs.source),
             units=(config.unit_id,),
             drift=drift,
             heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en, yaw_rad),
-            sys_outline_dbh=w_dbh * outline,
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -186,15 +156,8 @@ class Track:
 
     @property
     def s_systematic(self) -> np.ndarray:
-        """(3, 3) systematic floor with the GNSS bias taken as constant: M M^T for M the
-        information-weighted mean of the observations' systematic square roots, the outline's
-        DBH share averaged over the view directions (module doc)."""
-        s = np.zeros((3, 3))
-        m = self.sys_sum_pos / self.sys_w_pos
-        s[:2, :2] = m @ m.T
-        outline = self.sys_outline_dbh
-        s[2, 2] = (self.sys_sum_dbh**2 + float(np.vdot(outline, outline).real)) / self.sys_w_dbh**2
-        return s
+        """(3, 3) systematic floor with the GNSS bias taken as constant (edge.fusion.floor)."""
+        return self.floor_sums.covariance()
 
     def gnss_average_factor(self, gnss_tau_s: float) -> float:
         """K(tau) over this track's observation times (1 without drift moments or for an
@@ -273,13 +236,7 @@ class Track:
         r = filter_noise(obs)
         self._x, self._p = kf_update(x, p, observation_vector(obs), R=r, H=_EYE3)
         s = systematic_covariance(obs)
-        w_pos, w_dbh = _weights(r)
-        self.sys_w_pos += w_pos
-        self.sys_sum_pos = self.sys_sum_pos + w_pos * sqrtm_psd(s[:2, :2])
-        self.sys_w_dbh += w_dbh
-        common, outline = dbh_systematic_parts(obs)
-        self.sys_sum_dbh += w_dbh * common
-        self.sys_outline_dbh = self.sys_outline_dbh + w_dbh * outline
+        self.floor_sums.add(obs, r, s)
         if self.drift is not None:
             if gnss_bias_cov_en is None:
                 self.drift = None  # an observation of unknown GNSS bias: back to the full floor
@@ -324,11 +281,7 @@ class Track:
         x = p @ (info_a @ self.x + info_b @ other.x)
         self._x = x.reshape(3, 1)
         self._p = 0.5 * (p + p.T)
-        self.sys_w_pos += other.sys_w_pos
-        self.sys_sum_pos = self.sys_sum_pos + other.sys_sum_pos
-        self.sys_w_dbh += other.sys_w_dbh
-        self.sys_sum_dbh += other.sys_sum_dbh
-        self.sys_outline_dbh = self.sys_outline_dbh + other.sys_outline_dbh
+        self.floor_sums.merge(other.floor_sums)
         if self.drift is not None and other.drift is not None:
             self.drift.merge(other.drift)
         else:

@@ -79,7 +79,7 @@ class StemObservation:
     """The outline harmonics' share of sigma_dbh_systematic_cm (cm, one per harmonic k of
     edge.measure.uncertainty.SHAPE_HARMONICS; empty: none). Harmonic k's error goes as
     cos(k (view_azimuth_rad - phase)): common to readings from one direction, averaged by
-    readings from around the stem (edge.fusion.track)."""
+    readings from around the stem (edge.fusion.floor)."""
 
     @property
     def cov_en(self) -> np.ndarray:

@@ -26,7 +26,7 @@ Stages (the names of StemObservation.budget / position_budget):
   ovality, i.e. diameter ratios around 1.1, and 0.015 / 0.015 / 0.01 for 3..5 lobes).
   That outline part is booked per harmonic as well (StemObservation.sigma_dbh_outline_cm,
   shape_rel_terms): harmonic k's error goes as cos(k (view - phi_k)) with the view direction, so
-  the fusion averages it over the directions a stem was seen from (edge.fusion.track) instead of
+  the fusion averages it over the directions a stem was seen from (edge.fusion.floor) instead of
   taking it as one error common to every reading.
   Added to it: the evidence of the data, a coherent outline deviation of rms e (the residual rms
   beyond noise, significance-thresholded) moves a fitted circle's radius by about e, and the
