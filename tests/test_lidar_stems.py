@@ -128,3 +128,56 @@ def test_the_grid_components_are_those_of_every_linked_pair() -> None:
         want = connected_labels(len(xy), cKDTree(xy).query_pairs(link, output_type="ndarray"))
         got = link_components(xy, link, grid_from_points=0)
         assert got[0] == want[0] and np.array_equal(got[1], want[1])
+
+
+def ring(rng, centre, radius, z, n=24, noise=0.01):
+    """One laser ring across the near side of a circular section at height z above the ground:
+    n samples evenly spaced along the visible arc (as the azimuth steps fall), a random phase."""
+    view = np.arctan2(SENSOR[1] - centre[1], SENSOR[0] - centre[0])
+    half = np.arccos(min(radius / np.hypot(*(centre[:2] - SENSOR[:2])), 1.0))
+    a = view - half + (np.arange(n) + rng.uniform()) * (2 * half / n)
+    p = np.stack([centre[0] + radius * np.cos(a), centre[1] + radius * np.sin(a)], axis=1)
+    ray = p - SENSOR[:2]
+    p += ray / np.linalg.norm(ray, axis=1)[:, None] * rng.normal(0, noise, (n, 1))
+    return np.column_stack([p, np.full(n, ground(*centre[:2]) + z)])
+
+
+@pytest.mark.parametrize("lean_deg", [0.0, 8.0, 14.0])
+def test_finds_a_leaning_stem_with_its_lean(lean_deg: float) -> None:
+    """A stem leaning away from the sensor, across the view or towards it, as the rings at each
+    height see it (its centre moves along the lean with height): found in every case, its lean
+    measured to a degree and its column followed up the leaning axis (a vertical column test
+    rejects the upper and lower ends of a stem leaning 8 degrees or more along the line of
+    sight; a stem within 3 degrees of vertical is taken as vertical)."""
+    rng = np.random.default_rng(12)
+    for azimuth in (0.0, np.pi / 2, np.pi):
+        base = np.array([5.0, 1.0])
+        lean = np.tan(np.radians(lean_deg)) * np.array([np.cos(azimuth), np.sin(azimuth)])
+        pts = np.concatenate([ring(rng, base + lean * (z - 1.3), 0.15, z)
+                              for z in np.arange(0.4, 2.4, 0.12)])
+        g = rng.uniform(-8, 8, (8000, 2)) + np.array([5.0, 0.0])
+        pts = np.concatenate([pts, np.column_stack([g, ground(*g.T)])])
+        gz = ground(pts[:, 0], pts[:, 1])
+        found = find_stems(pts, np.broadcast_to(SENSOR, pts.shape), gz, LidarStemConfig(),
+                           Counter())
+        assert len(found) == 1, (lean_deg, azimuth)
+        stem = found[0]
+        assert np.hypot(*(np.subtract(stem.lean, lean))) < np.tan(np.radians(1.0))
+        assert np.ptp(pts[stem.index, 2] - gz[stem.index]) > 1.5  # the column, not the band
+
+
+def test_a_stem_with_one_ring_in_the_band_is_left_to_its_column() -> None:
+    """Undergrowth hides all but one ring of a stem's 1.0-1.6 m band (the rings above and below
+    it are seen): found from its column. An arc of foliage at that height alone, with nothing
+    above or below it, is not a column."""
+    rng = np.random.default_rng(13)
+    rings = [z for z in np.arange(0.4, 2.4, 0.12) if not 1.0 <= z <= 1.6] + [1.3]
+    stem = np.concatenate([ring(rng, np.array([4.0, -1.0]), 0.2, z) for z in rings])
+    leaf = ring(rng, np.array([3.0, 2.5]), 0.2, 1.3, noise=0.005)
+    g = rng.uniform(-8, 8, (8000, 2)) + np.array([4.0, 0.0])
+    pts = np.concatenate([stem, leaf, np.column_stack([g, ground(*g.T)])])
+    rejections: Counter[str] = Counter()
+    found = find_stems(pts, np.broadcast_to(SENSOR, pts.shape), ground(pts[:, 0], pts[:, 1]),
+                       LidarStemConfig(), rejections)
+    assert [(round(f.east_m), round(f.north_m)) for f in found] == [(4, -1)]
+    assert rejections["not_a_column"] == 1

@@ -229,3 +229,56 @@ def test_the_footprint_widening_common_to_a_stems_readings_is_not_averaged_away(
     assert footprint_random == 0.0
     assert floor**2 - floor_random**2 >= footprint**2 * (1 - 1e-9), (floor, floor_random,
                                                                     footprint)
+
+
+def test_a_leaning_stem_is_fitted_about_the_finders_lean():
+    """Stems leaning 14 degrees (the synthetic vertical stem's points sheared along the lean
+    about breast height, no pose or extrinsic error): with the stem finder's lean as the centre
+    of the lean prior the fit takes the lean and the breast-height centre is as good as the
+    vertical stem's; with the vertical prior (sigma 0.1) the fitted lean stays near zero."""
+    exact = dataclasses.replace(CLEAN, pose_bias_sigma_m=0.0, pose_noise_sigma_m=0.0,
+                                heading_sigma_rad=0.0, extrinsic_xyz_m=(0.0, 0.0, 0.0),
+                                extrinsic_rpy_rad=(0.0, 0.0, 0.0))
+    rng = np.random.default_rng(21)
+    lean_err, pos_err = [], []
+    for _ in range(60):
+        points, truth = synth_stem(rng, "circle", exact)
+        a = rng.uniform(0, 2 * np.pi)
+        lean = 0.25 * np.array([np.cos(a), np.sin(a)])
+        xyz = points.xyz.copy()
+        xyz[:, :2] += (xyz[:, 2] - (points.ground_z + 1.3))[:, None] * lean
+        leaning = dataclasses.replace(points, xyz=xyz, lean=(lean[0], lean[1]))
+        obs = [measure_stem(p) for p in (points, leaning,
+                                         dataclasses.replace(leaning, lean=(0.0, 0.0)))]
+        if all(isinstance(o, StemObservation) for o in obs):
+            lean_err.append([np.hypot(o.features["lean_east"] - lean[0],
+                                      o.features["lean_north"] - lean[1]) for o in obs[1:]])
+            pos_err.append([np.hypot(o.east_m - truth.centre_en[0], o.north_m - truth.centre_en[1])
+                            for o in obs])
+    lean_err, pos_err = np.array(lean_err), np.array(pos_err)
+    assert len(lean_err) >= 45
+    assert np.median(lean_err[:, 0]) < 0.03 and np.median(lean_err[:, 1]) > 0.2
+    assert np.median(pos_err[:, 1]) <= 1.15 * np.median(pos_err[:, 0])
+
+
+def test_the_footprint_widening_setting_moves_the_silhouette_by_its_share_of_the_footprint():
+    """footprint_widening is the share of the footprint's half-width w (at the stem's range)
+    taken off each silhouette edge: from 0.5 to 0.75 the extreme-points DBH falls by a quarter
+    of w per edge, 2 x w / 4, and the reconciled DBH falls with it (on the median: the
+    chi-square gate may keep another set of candidates)."""
+    rng = np.random.default_rng(31)
+    ratios, falls = [], []
+    for _ in range(40):
+        points, _truth = synth_stem(rng, "circle", CLEAN, range_m=float(rng.uniform(6, 12)))
+        a, b = (measure_stem(points, MeasureConfig(footprint_widening=f)) for f in (0.5, 0.75))
+        if not (isinstance(a, StemObservation) and isinstance(b, StemObservation)):
+            continue
+        if np.isfinite(a.features["extreme_dbh_cm"]) and np.isfinite(b.features["extreme_dbh_cm"]):
+            cfg = MeasureConfig()
+            w = 0.5 * (cfg.beam_exit_width_m + cfg.beam_divergence_rad * a.range_m)
+            ratios.append((a.features["extreme_dbh_cm"] - b.features["extreme_dbh_cm"])
+                          / (100 * 2 * 0.25 * w))
+        falls.append(a.dbh_cm - b.dbh_cm)
+    assert len(ratios) >= 25
+    assert 0.9 < np.median(ratios) < 1.2
+    assert np.median(falls) > 0.2

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import statistics
 from collections import Counter
 from pathlib import Path
 
@@ -146,7 +145,10 @@ def test_a_chunk_record_past_the_chunk_end_is_an_error() -> None:
 
 
 class _ReferenceGround:
-    """The per-cell ground map the vectorised one replaced (dict of sample lists)."""
+    """The per-cell ground map the vectorised one implements (dict of sample lists): per scan
+    and cell the lower median of the points within layer_m of the lowest; a cell's value the
+    sample_quantile of its samples, capped at max_step_m above the lowest mean of two opposite
+    neighbours' values."""
 
     def __init__(self, c: GroundConfig) -> None:
         self.c, self.samples = c, {}
@@ -156,13 +158,25 @@ class _ReferenceGround:
         for cell in {tuple(v) for v in ij.tolist()}:
             z = np.sort(xyz[(ij[:, 0] == cell[0]) & (ij[:, 1] == cell[1]), 2])
             if len(z) >= self.c.min_points:
+                layer = z[z <= z[0] + self.c.layer_m]
                 lst = self.samples.setdefault(cell, [])
-                lst.append(float(z[int(len(z) * self.c.quantile)]))
+                lst.append(float(layer[(len(layer) - 1) // 2]))
                 del lst[: -self.c.max_samples]
 
-    def cell(self, i: int, j: int) -> float | None:
+    def low(self, i: int, j: int) -> float | None:
         lst = self.samples.get((i, j))
-        return None if lst is None else statistics.median(lst)
+        if lst is None:
+            return None
+        return sorted(lst)[int((len(lst) - 1) * self.c.sample_quantile)]
+
+    def cell(self, i: int, j: int) -> float | None:
+        own = self.low(i, j)
+        if own is None:
+            return None
+        pairs = [(self.low(i + di, j + dj), self.low(i - di, j - dj))
+                 for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1))]
+        means = [0.5 * (a + b) for a, b in pairs if a is not None and b is not None]
+        return min([own] + [m + self.c.max_step_m for m in means])
 
     def heights(self, east: np.ndarray, north: np.ndarray) -> np.ndarray:
         c = self.c

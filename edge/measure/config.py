@@ -45,6 +45,10 @@ class MeasureConfig:
     # footprint clips the stem, so silhouettes are widened and edge samples are off the surface
     beam_divergence_rad: float = 0.003  # VLP-16 datasheet horizontal divergence (full angle)
     beam_exit_width_m: float = 0.0127  # VLP-16 datasheet beam width at the exit window
+    # the expected share of the footprint's half-width w by which a silhouette edge is widened:
+    # anywhere in [0, w] (the stem's echo must beat the background's; a sensor calibration, see
+    # edge.measure.extreme), 0.5 the midpoint (the least worst case for an unknown background)
+    footprint_widening: float = 0.5
     ring_gap_rad: float = 0.0044  # elevation gap (0.25 deg) that separates two rings
     ring_margin_m: float = 0.3  # rings are taken whole: points this far beyond the slice range
     # --- quality gates ---

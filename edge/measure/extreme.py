@@ -16,8 +16,11 @@ range rho is w = (exit_width + divergence x rho) / 2 (VLP-16 datasheet: 12.7 mm 
 not known from one return: where the background lies within the sensor's merge window the clipped
 return is a mixed pixel at the energy-weighted mean range, pulled off the stem (and dropped as a
 non-inlier) the more the smaller the clipped fraction; with no such background it is a clean stem
-range out to the full w. So the widening of an edge lies in [0, w / rho]: it is corrected by its
-midpoint and booked with the largest variance any distribution on that interval can have,
+range out to the full w. So the widening of an edge lies in [0, w / rho]: it is corrected by
+``widening`` (MeasureConfig.footprint_widening) x w / rho, by default the midpoint, the least
+worst case while the background is unknown (this project's forest simulator realises about
+three quarters of w, the tests' synthetic stems less: a sensor and stand calibration), and
+booked with the largest variance any distribution on that interval can have,
 (w / rho)^2 / 4 (common to all rings: the same physics at the same range). The quantisation phase
 differs between sweeps, so its variance averages over the sweeps of the window.
 Frame: horizontal site EN metres; angles in radians.
@@ -107,7 +110,7 @@ def edge_geometry(
 
 
 def edge_offset_moments(
-    lat_m: np.ndarray, w_m: np.ndarray, step_m: np.ndarray, k: int = 8
+    lat_m: np.ndarray, w_m: np.ndarray, step_m: np.ndarray, k: int = 8, widening: float = 0.5
 ) -> tuple[np.ndarray, np.ndarray]:
     """(mean, 1-sigma) of the outward radial offset (m) of a sample lat_m from its ring's
     outermost sample: the outermost one lies eps - u outside the true silhouette, with the
@@ -118,12 +121,15 @@ def edge_offset_moments(
     The mean takes eps uniform on [0, w]; the spread takes the distribution of eps on [0, w] with
     the largest variance (half at 0, half at w; how far the clipped returns still give a stem
     range depends on the unknown background, see edge.measure.extreme), as the extreme-points
-    candidate does. Midpoint quadrature over u (and eps), k nodes each."""
+    candidate does. Midpoint quadrature over u (and eps), k nodes each. ``widening``: the mean
+    of eps as a share of w (MeasureConfig.footprint_widening; 0.5: eps uniform on [0, w], else
+    uniform on the widest interval within [0, w] with that mean)."""
     q = (np.arange(k) + 0.5) / k
+    lo, hi = max(0.0, 2 * widening - 1), min(1.0, 2 * widening)
     w = np.asarray(w_m, float)[:, None, None]
     u = np.asarray(step_m, float)[:, None, None] * q[None, None, :]
     lat = np.asarray(lat_m, float)[:, None, None]
-    mean = np.maximum(w * q[None, :, None] - u - lat, 0.0).mean(axis=(1, 2))
+    mean = np.maximum(w * (lo + (hi - lo) * q[None, :, None]) - u - lat, 0.0).mean(axis=(1, 2))
     x_w = np.maximum(w - u - lat, 0.0)[:, 0, :]  # eps = w (eps = 0 gives x = 0)
     m2 = 0.5 * x_w.mean(axis=1)
     var = 0.5 * (x_w**2).mean(axis=1) - m2**2 + (m2 - mean) ** 2
@@ -166,6 +172,7 @@ def extreme_points_diameter(
     min_ring_points: int = 3,
     occluder_xy: np.ndarray | None = None,
     n_sweeps: int = 1,
+    widening: float = 0.5,
 ) -> ExtremeEstimate:
     """Silhouette-based radius and centre from the stem's inlier points, ring by ring.
 
@@ -176,7 +183,7 @@ def extreme_points_diameter(
     rings come from (their azimuth quantisation phases are independent). Raises MeasureError
     without a usable ring.
     """
-    radii, centres, steps, halves, fronts, dists, n_central, widen = _ring_silhouettes(
+    radii, centres, steps, halves, fronts, dists, n_central, widen = _ring_silhouettes(widening,
         np.asarray(xy, float), np.asarray(sensor_xy, float), np.asarray(rings),
         np.asarray(centre_guess, float), range_sigma_m, beam_divergence_rad, beam_exit_width_m,
         min_ring_points,
@@ -238,8 +245,8 @@ def _ring_runs(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return order, starts, np.diff(np.concatenate([starts, [len(order)]]))
 
 
-def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_divergence_rad,
-                      beam_exit_width_m, min_ring_points, occ):
+def _ring_silhouettes(widening, xy, sensor_xy, rings, centre_guess, range_sigma_m,
+                      beam_divergence_rad, beam_exit_width_m, min_ring_points, occ):
     """Each usable ring's silhouette estimate (see extreme_points_diameter), all rings at once:
     (radius, centre (2,), azimuth step, half-width, front range, centre distance, central
     points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
@@ -280,7 +287,7 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     rng_edge = 0.5 * (rng_all[lo_at] + rng_all[hi_at])
     w_ang = footprint_half_width_m(rng_edge, beam_exit_width_m, beam_divergence_rad) / np.maximum(
         rng_edge, 1e-3)
-    half = 0.5 * (az_hi - az_lo + step) - 0.5 * w_ang
+    half = 0.5 * (az_hi - az_lo + step) - widening * w_ang
     bis = 0.5 * (az_hi + az_lo)
     s = np.sin(half)
     # each point's range at angle a from the bisector gives the centre distance d:

@@ -9,6 +9,7 @@ Frames: site ENU metres; DBH in cm; every sigma is 1-sigma.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 
 import numpy as np
 
@@ -53,26 +54,15 @@ __all__ = ["MeasureConfig", "measure_stem"]
 log = logging.getLogger(__name__)
 
 
-def _validate(points: StemPoints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    xyz = np.asarray(points.xyz, dtype=np.float64)
-    sensor = np.asarray(points.sensor_xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or sensor.shape != xyz.shape:
-        raise MeasureError(
-            f"StemPoints.xyz and sensor_xyz must both be (N, 3), got {xyz.shape} and {sensor.shape}"
-        )
-    if points.sweep is None:
-        sweep = np.zeros(len(xyz), dtype=np.int64)
-    else:
-        sweep = np.asarray(points.sweep).astype(np.int64, copy=False).reshape(-1)
-        if sweep.shape != (len(xyz),):
-            raise MeasureError(f"StemPoints.sweep must be (N,) = ({len(xyz)},), got {sweep.shape}")
-    good = np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(sensor), axis=1)
-    return xyz[good], sensor[good], sweep[good]
-
-
 def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
          init: tuple[float, float, float] | None = None, offsets=None, extra=None,
          groups=None, max_fits: int = 3) -> CircleFit:
+    """fit_robust with the measurement's settings, its lean prior centred on the finder's lean
+    (``points.lean``): the points are fitted moved onto that lean's upright axis (a translation
+    of the lean parameters, residuals and covariance unchanged), the lean put back after."""
+    lean0 = np.asarray(points.lean, dtype=np.float64)
+    if lean0.any():
+        xy = xy - (z - z_ref)[:, None] * lean0
     fit, _ = fit_robust(
         xy, z, z_ref, sensor_xy, range_sigma_m=points.range_sigma_m,
         angle_sigma_rad=points.angle_sigma_rad, beam_divergence_rad=cfg.beam_divergence_rad,
@@ -81,6 +71,8 @@ def _fit(xy, z, z_ref, sensor_xy, points: StemPoints, cfg: MeasureConfig,
         algebraic=cfg.algebraic, init=init, offsets=offsets, extra_sigma=extra, groups=groups,
         max_fits=max_fits, inliers=False,
     )
+    if lean0.any():
+        fit = replace(fit, params=fit.params + np.concatenate([np.zeros(3), lean0]))
     return fit
 
 
@@ -96,7 +88,7 @@ def measure_stem(
     asks for (correction_enabled, correction_model; edge.measure.correction).
     """
     cfg = config or MeasureConfig()
-    xyz, sensor, sweep = _validate(points)
+    xyz, sensor, sweep = points.finite_arrays()
     if (reason := too_few_points(len(xyz), cfg.min_points)) is not None:
         return Rejection(reason, f"{len(xyz)} finite points in the candidate")
     xy_all, sxy_all = xyz[:, :2], sensor[:, :2]
@@ -151,7 +143,8 @@ def measure_stem(
     off_all = np.zeros(len(xyz))
     ext_all = np.zeros(len(xyz))
     clip = lat < w_fp
-    off_all[clip], ext_all[clip] = edge_offset_moments(lat[clip], w_fp[clip], st_fp[clip])
+    off_all[clip], ext_all[clip] = edge_offset_moments(lat[clip], w_fp[clip], st_fp[clip],
+                                                       widening=cfg.footprint_widening)
     # the widening of one silhouette side is one physical error for all its rings (the same
     # background behind it): a group of the fit's common errors
     grp_all = np.where(clip, side, -1)
@@ -184,6 +177,7 @@ def measure_stem(
     near_fit = own & (np.abs(resid_all) < tol)
     stem_pts = sl_range & near_fit
     start = tuple(fit.params[:3])
+    lean = fit.params[3:5]
     sl_dbh, sl_sig = [], []
     for sl in neighbour_slices(height, low_m=cfg.slice_low_m, high_m=cfg.slice_high_m,
                                slice_height_m=cfg.slice_height_m):
@@ -192,8 +186,11 @@ def measure_stem(
             continue
         try:
             # no groups: a slice's DBH sigma takes cov / cov_nominal only, never cov_common
+            # started from the band's circle moved up or down its leaning axis to the slice
+            rise = sl.centre_m - cfg.breast_height_m
             f = _fit(xy_all[m], xyz[m, 2], ground_z + sl.centre_m, sxy_all[m], points, cfg,
-                     init=start, offsets=off_all[m], extra=ext_all[m], max_fits=1)
+                     init=(start[0] + lean[0] * rise, start[1] + lean[1] * rise, start[2]),
+                     offsets=off_all[m], extra=ext_all[m], max_fits=1)
         except MeasureError:
             continue
         sl_dbh.append(200 * f.radius)
@@ -228,6 +225,7 @@ def measure_stem(
             beam_exit_width_m=cfg.beam_exit_width_m,
             occluder_xy=xy_all[in_range & ~own],
             n_sweeps=len(set(sweep[ring_pts].tolist())),
+            widening=cfg.footprint_widening,
         )
         candidates.append(extreme_candidate(ext))
     except MeasureError:

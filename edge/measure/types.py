@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from edge.measure.errors import MeasureError
+
 __all__ = ["Rejection", "StemObservation", "StemPoints"]
 
 
@@ -39,6 +41,26 @@ class StemPoints:
     source: str  # "camera" | "lidar"
     sweep: np.ndarray | None = None  # (N,) int: which LiDAR sweep (rotation) of the window each
     #   point came from; rings and silhouettes are per sweep, since the sensor moves between them
+    lean: tuple[float, float] = (0.0, 0.0)  # the stem finder's lean (dx/dz, dy/dz): the fits'
+    #   lean prior is centred there
+
+    def finite_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(xyz, sensor_xyz, sweep) as float64 / int64 arrays, the rows with a non-finite
+        coordinate left out. Raises MeasureError for malformed shapes."""
+        xyz = np.asarray(self.xyz, dtype=np.float64)
+        sensor = np.asarray(self.sensor_xyz, dtype=np.float64)
+        if xyz.ndim != 2 or xyz.shape[1] != 3 or sensor.shape != xyz.shape:
+            raise MeasureError(f"StemPoints.xyz and sensor_xyz must both be (N, 3), got "
+                               f"{xyz.shape} and {sensor.shape}")
+        if self.sweep is None:
+            sweep = np.zeros(len(xyz), dtype=np.int64)
+        else:
+            sweep = np.asarray(self.sweep).astype(np.int64, copy=False).reshape(-1)
+            if sweep.shape != (len(xyz),):
+                raise MeasureError(
+                    f"StemPoints.sweep must be (N,) = ({len(xyz)},), got {sweep.shape}")
+        good = np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(sensor), axis=1)
+        return xyz[good], sensor[good], sweep[good]
 
 
 @dataclass(frozen=True)

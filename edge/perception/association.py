@@ -101,6 +101,7 @@ class CameraCandidate:
     detection_score: float
     box_size_px: float  # box height in pixels of the original image
     detection: int  # index of the detection in the frame's list
+    lean: tuple[float, float] = (0.0, 0.0)  # the finder's (dx/dz, dy/dz), see StemCandidate
 
 
 def _iou_1d(a0: float, a1: float, b0: float, b1: float) -> float:
@@ -307,6 +308,7 @@ def _through_finder(
         detection_score=float(det.score),
         box_size_px=float(det.height_px),
         detection=k,
+        lean=stem.lean,
     )
 
 

@@ -1,14 +1,21 @@
 """A ground height map of the site built from LiDAR scans as the vehicle drives.
 
 A VLP-16 at about 1 m sees no ground within about 4 m of itself, so the ground under a stem
-beside the path comes from earlier scans: each scan adds, per grid cell, a low quantile of the
-heights of its points in that cell; a cell's ground is the median of what the scans gave it.
-Frame: site ENU metres.
+beside the path comes from earlier scans. Each scan adds, per grid cell, the median height of its
+lowest layer of points in that cell (within ``layer_m`` of the lowest; a stem or a shrub puts far
+more points in a cell than the ground around it does, so any fixed quantile of the cell's heights
+lands on them), leaving out points higher above the LiDAR than ``max_slope`` times their
+distance (no ground that steep: crowns, upper stems). A cell's ground is a low quantile of what
+the scans gave it (a scan that saw the ground past a stem beats one that saw only the stem), at
+most ``max_step_m`` above the mean of two opposite neighbours' (the lowest such pair: on a
+plane slope every pair's mean is the cell's own ground; a stem or a shrub hides the ground of
+the cells it stands in and shadows from every scan, and their samples are the stem's or the
+shrub's, up to metres above the ground, where the neighbours on the other sides see the ground
+around it). Frame: site ENU metres.
 """
 
 from __future__ import annotations
 
-import statistics
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,10 +24,13 @@ import numpy as np
 @dataclass(frozen=True)
 class GroundConfig:
     cell_m: float = 1.0
-    quantile: float = 0.1  # of the heights of a scan's points in one cell
+    layer_m: float = 0.15  # a scan's sample: the median of a cell's points this near its lowest
     min_points: int = 5  # per cell and scan
+    max_slope: float = 0.3  # points above the LiDAR by more than this x distance are not ground
     max_samples: int = 32  # per cell: the most recent scans kept
+    sample_quantile: float = 0.1  # a cell's ground: this quantile of its scans' samples
     search_cells: int = 2  # how far a query looks for a cell with data
+    max_step_m: float = 0.15  # a cell's ground is at most this above its neighbours' (module doc)
 
 
 _OFFSET = 1 << 31
@@ -35,6 +45,17 @@ def _key(i: int, j: int) -> int:
     """_keys of one cell, in Python ints (the same int64 value)."""
     k = ((i + _OFFSET) * (1 << 32) + (j + _OFFSET)) & ((1 << 64) - 1)
     return k - (1 << 64) if k >= 1 << 63 else k
+
+
+def _cells_of(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (i, j) of each _keys key."""
+    k = keys.astype(np.int64).view(np.uint64)
+    return ((k >> np.uint64(32)).astype(np.int64) - _OFFSET,
+            (k & np.uint64(0xFFFFFFFF)).astype(np.int64) - _OFFSET)
+
+
+#: the 8 neighbours of a cell, (di, dj): the k-th and the (k + 4)-th are opposite
+_NEIGHBOURS = ((1, 0), (0, 1), (1, 1), (1, -1), (-1, 0), (0, -1), (-1, -1), (-1, 1))
 
 
 def _dense_cells(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -68,8 +89,9 @@ def _window_range(
 
 class GroundMap:
     """Per-cell samples in ring buffers (one row per cell, the ``max_samples`` most recent scans'
-    low quantiles); a cell's median is recomputed, for all cells asked at once, only when it
-    got a new sample since it was last asked."""
+    lowest-layer medians); a cell's low quantile of them is recomputed, for all cells asked at
+    once, only when it got a new sample since it was last asked, and its ground (that quantile
+    capped by its neighbours') when it or a neighbour did."""
 
     def __init__(self, config: GroundConfig | None = None) -> None:
         self.config = config or GroundConfig()
@@ -79,8 +101,11 @@ class GroundMap:
         cap, m = 1024, self.config.max_samples
         self._buf = np.empty((cap, m))
         self._count = np.zeros(cap, np.int64)  # samples ever added per row
-        self._median = np.full(cap, np.nan)
-        self._dirty = np.zeros(cap, bool)
+        self._low = np.full(cap, np.nan)
+        self._dirty = np.zeros(cap, bool)  # the low quantile is out of date
+        self._ground = np.full(cap, np.nan)
+        self._stale = np.zeros(cap, bool)  # the ground is out of date
+        self._keys = np.zeros(cap, np.int64)  # each row's cell key
 
     def _rows(self, keys: np.ndarray, create: bool) -> np.ndarray:
         """Row per cell key (-1 where the cell has no data and ``create`` is false; with
@@ -94,13 +119,14 @@ class GroundMap:
         if create and (new := np.flatnonzero(~hit)).size:
             n0 = len(self._row)
             rows[new] = np.arange(n0, n0 + len(new))
+            if n0 + len(new) > len(self._count):
+                self._grow(n0 + len(new))
+            self._keys[rows[new]] = keys[new]
             self._row.update(zip(keys[new].tolist(), rows[new].tolist(), strict=True))
             order = np.argsort(keys[new])
             at = np.searchsorted(sk, keys[new][order])
             self._sorted_keys = np.insert(sk, at, keys[new][order])
             self._sorted_rows = np.insert(self._sorted_rows, at, rows[new][order])
-            if n0 + len(new) > len(self._count):
-                self._grow(n0 + len(new))
         return rows
 
     def _grow(self, need: int) -> None:
@@ -108,15 +134,22 @@ class GroundMap:
         extra = cap - len(self._count)
         self._buf = np.concatenate([self._buf, np.empty((extra, self._buf.shape[1]))])
         self._count = np.concatenate([self._count, np.zeros(extra, np.int64)])
-        self._median = np.concatenate([self._median, np.full(extra, np.nan)])
+        self._low = np.concatenate([self._low, np.full(extra, np.nan)])
         self._dirty = np.concatenate([self._dirty, np.zeros(extra, bool)])
+        self._ground = np.concatenate([self._ground, np.full(extra, np.nan)])
+        self._stale = np.concatenate([self._stale, np.zeros(extra, bool)])
+        self._keys = np.concatenate([self._keys, np.zeros(extra, np.int64)])
 
-    def add_scan(self, xyz: np.ndarray) -> None:
-        """Add one scan's points (N, 3), site ENU. Only their low quantile per cell is used, so
-        stems, shrubs and logs above the ground barely move it."""
+    def add_scan(self, xyz: np.ndarray, origin: np.ndarray | None = None) -> None:
+        """Add one scan's points (N, 3), site ENU, with the LiDAR origin at each one's firing
+        (N, 3; None: no slope cut). Only each cell's lowest layer is used, so stems, shrubs and
+        logs above the ground barely move it."""
+        c = self.config
+        if origin is not None and len(xyz):
+            reach = np.hypot(xyz[:, 0] - origin[:, 0], xyz[:, 1] - origin[:, 1])
+            xyz = xyz[xyz[:, 2] - origin[:, 2] <= c.max_slope * reach]
         if len(xyz) == 0:
             return
-        c = self.config
         i = np.floor(xyz[:, 0] / c.cell_m).astype(np.int64)
         j = np.floor(xyz[:, 1] / c.cell_m).astype(np.int64)
         key, z = _keys(i, j), xyz[:, 2]
@@ -139,42 +172,63 @@ class GroundMap:
                                                             [True]])))
         starts = np.cumsum(counts) - counts
         keep = counts >= c.min_points
-        picks = order[starts[keep] + (counts[keep] * c.quantile).astype(np.int64)]
+        # each cell's lowest layer (its points within layer_m of its lowest) and its lower median
+        zs = z[order]
+        n_layer = np.add.reduceat(zs <= np.repeat(zs[starts], counts) + c.layer_m, starts)
+        picks = order[starts[keep] + (n_layer[keep] - 1) // 2]
         rows = self._rows(key[order[starts[keep]]], create=True)  # unique: one sample per cell
         self._buf[rows, self._count[rows] % c.max_samples] = z[picks]
         self._count[rows] += 1
         self._dirty[rows] = True
+        self._stale[rows] = True
+        around = self._neighbour_rows(rows)
+        self._stale[around[around >= 0]] = True
 
-    def _heights_of(self, rows: np.ndarray) -> np.ndarray:
-        """Ground (m) of cell rows (-1: NaN): the median of each cell's samples (exactly
-        statistics.median's), recomputed where the cell is dirty."""
-        ok = rows >= 0
-        dirty = np.unique(rows[ok][self._dirty[rows[ok]]])
+    def _neighbour_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 8) the rows of each row's 8 neighbour cells (-1: no data)."""
+        i, j = _cells_of(self._keys[rows])
+        keys = np.concatenate([_keys(i + di, j + dj) for di, dj in _NEIGHBOURS])
+        return self._rows(keys, False).reshape(len(_NEIGHBOURS), -1).T
+
+    def _refresh_lows(self, rows: np.ndarray) -> None:
+        """Recompute the low quantile (``sample_quantile``, the lower sample) of each cell's
+        samples for the dirty rows among ``rows``."""
+        dirty = np.unique(rows[self._dirty[rows]])
         if dirty.size:
             m = self.config.max_samples
             n = np.minimum(self._count[dirty], m)
             vals = np.where(np.arange(m)[None, :] < n[:, None], self._buf[dirty], np.inf)
             vals.sort(axis=1)
-            k = np.arange(len(dirty))
-            mid = vals[k, n // 2]
-            even = n % 2 == 0
-            mid[even] = (vals[k[even], n[even] // 2 - 1] + mid[even]) / 2
-            self._median[dirty] = mid
+            at = ((n - 1) * self.config.sample_quantile).astype(np.int64)
+            self._low[dirty] = vals[np.arange(len(dirty)), at]
             self._dirty[dirty] = False
+
+    def _heights_of(self, rows: np.ndarray) -> np.ndarray:
+        """Ground (m) of cell rows (-1: NaN): each cell's low quantile, cut to at most
+        ``max_step_m`` above the lowest mean of the low quantiles of two opposite known neighbours
+        (not cut where no opposite pair is known); recomputed where the cell or a neighbour
+        changed."""
+        ok = rows >= 0
+        stale = np.unique(rows[ok][self._stale[rows[ok]]])
+        if stale.size:
+            c = self.config
+            around = self._neighbour_rows(stale)
+            self._refresh_lows(np.concatenate([stale, around[around >= 0]]))
+            vals = np.where(around >= 0, self._low[around], np.inf)
+            pairs = 0.5 * (vals[:, :4] + vals[:, 4:])  # inf where either is unknown
+            cap = pairs.min(axis=1) + c.max_step_m
+            self._ground[stale] = np.minimum(self._low[stale], cap)
+            self._stale[stale] = False
         out = np.full(len(rows), np.nan)
-        out[ok] = self._median[rows[ok]]
+        out[ok] = self._ground[rows[ok]]
         return out
 
     def _cell(self, cell: tuple[int, int]) -> float | None:
-        """A cell's ground: the median of its scans' low quantiles (None: no data)."""
+        """A cell's ground (``_heights_of``; None: no data)."""
         row = self._row.get(_key(*cell))
         if row is None:
             return None
-        if self._dirty[row]:
-            n = min(int(self._count[row]), self.config.max_samples)
-            self._median[row] = statistics.median(self._buf[row, :n].tolist())
-            self._dirty[row] = False
-        return float(self._median[row])
+        return float(self._heights_of(np.array([row]))[0])
 
     def _wide(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
         """``height`` at the corner (i + 1, j + 1) x cell of each cell (i, j), NaN for None: the

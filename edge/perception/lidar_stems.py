@@ -8,16 +8,21 @@ stem when it passes shape and verticality checks:
 - an arc: an algebraic (Kasa) circle fits it with a residual small against its radius, the radius
   is plausible, and the centre lies beyond the points as seen from the sensor (a convex stem
   shows its near side); leafy undergrowth scatters and fails this;
-- vertical: the cluster spans at least ``min_height_span_m`` of height and its upper and lower
-  halves are centred within ``max_lean_offset_m`` of each other;
+- vertical: the cluster leans at most ``max_lean_deg`` (the least-squares drift of its points
+  with height, taken where it fits the points to one circle better than the vertical does: a
+  leaning stem's rings at different heights are offset along the lean, which would smear the
+  band's arc), and the upper and lower halves of the upright points are centred within
+  ``max_lean_offset_m`` of each other; a cluster spanning less than ``min_height_span_m`` of
+  height (one ring: undergrowth hides the rest of the band) has neither to test and is left to
+  the column check;
 - a column: the circle's inside is empty (as inventory tools check), and most points of the
-  column (0.8-1.9 m) near the circle's footprint lie on its surface (allowing for about 3 degrees
-  of lean and taper) over at least ``min_column_span_m`` of height; a fragment of foliage that
-  happens to fit an arc does not continue up and down as a stem does.
+  column (0.8-1.9 m) near the leaning axis lie on its surface (allowing for about 3 degrees of
+  lean error and taper) over at least ``min_column_span_m`` of height; a fragment of foliage
+  that happens to fit an arc does not continue up and down as a stem does.
 
 Each accepted stem is handed to measurement with the points of its column (0.3-2.5 m above
-ground) so the breast-height band and its neighbouring slices can be fitted. Rejections are
-counted by reason.
+ground, around the leaning axis) so the breast-height band and its neighbouring slices can be
+fitted. Rejections are counted by reason.
 """
 
 from __future__ import annotations
@@ -48,6 +53,8 @@ class LidarStemConfig:
     min_height_span_m: float = 0.12
     max_lean_offset_m: float = 0.05  # between the upper and lower halves' centres, plus ...
     lean_radius_ratio: float = 0.5  # ... this fraction of the radius (partial arcs wander)
+    max_lean_deg: float = 25.0  # stems leaning further are rejected as not vertical
+    lean_rms_ratio: float = 0.8  # the lean is taken where it cuts the circle's rms to this
     max_range_m: float = 25.0
     column_check_low_m: float = 0.8
     column_check_high_m: float = 1.9
@@ -59,13 +66,16 @@ class LidarStemConfig:
 
 @dataclass(frozen=True)
 class StemCandidate:
-    """A stem found in a window: its approximate centre and radius, and its column's points."""
+    """A stem found in a window: its approximate centre (site EN m, at the band points' median
+    height) and radius (m), its ground height (m), its column's points and its lean (dx/dz,
+    dy/dz; zero where the vertical fitted as well)."""
 
     east_m: float
     north_m: float
     radius_m: float
     ground_z: float
     index: np.ndarray  # indices into the window's points of the column around the stem
+    lean: tuple[float, float] = (0.0, 0.0)
 
 
 def kasa_circle(xy: np.ndarray) -> tuple[float, float, float, float]:
@@ -111,58 +121,105 @@ def find_stems(
         if isinstance(reason, str):
             rejections[reason] += 1
             continue
-        cx, cy, r = reason
+        cx, cy, r, lean, z_mid = reason
         if column_xy is None:
             column_xy = xyz[column_idx, 0], xyz[column_idx, 1]
-        # the column's points within r + 15 cm of the centre (squared distances, as a k-d
-        # tree's ball query compares them; a handful of stems per window needs no tree)
+        # the column's points within r + 15 cm of the axis (squared distances, as a k-d tree's
+        # ball query compares them; a handful of stems per window needs no tree)
         reach = r + 0.15
-        near = column_idx[(column_xy[0] - cx) ** 2 + (column_xy[1] - cy) ** 2 <= reach * reach]
-        column = _column_reason(xyz[near], h[near], cx, cy, r, c)
+        ax, ay = cx, cy
+        if lean != (0.0, 0.0):
+            dz = xyz[column_idx, 2] - z_mid
+            ax, ay = cx + lean[0] * dz, cy + lean[1] * dz
+        near = column_idx[(column_xy[0] - ax) ** 2 + (column_xy[1] - ay) ** 2 <= reach * reach]
+        column, surface = _column_reason(xyz[near], h[near], (cx, cy, r, z_mid), lean, c)
         if column is not None:
             rejections[column] += 1
             continue
+        if lean != (0.0, 0.0):  # measured again over the column's surface: twice the band's span
+            lean = _drift(surface[:, :2], surface[:, 2] - z_mid)
         # a band point's ground is known (np.median: np.nanmedian's value, without its NaN scan)
-        found.append(StemCandidate(cx, cy, r, float(np.median(ground_z[members])), np.sort(near)))
+        found.append(StemCandidate(cx, cy, r, float(np.median(ground_z[members])), np.sort(near),
+                                   lean))
     rejections["small_cluster"] += int(np.sum(sizes < c.min_points))
     return found
 
 
 def _column_reason(
-    pts: np.ndarray, h: np.ndarray, cx: float, cy: float, r: float, c: LidarStemConfig
-) -> str | None:
+    pts: np.ndarray, h: np.ndarray, circle: tuple[float, float, float, float],
+    lean: tuple[float, float], c: LidarStemConfig,
+) -> tuple[str | None, np.ndarray]:
+    """The column check of the circle (cx, cy, r, z: centre and radius m at height z m) on
+    the leaning axis: the rejection reason (None where it passes) and the points on the
+    surface."""
+    cx, cy, r, z_mid = circle
     near = (h >= c.column_check_low_m) & (h <= c.column_check_high_m)
     pts, h = pts[near], h[near]
-    off = np.hypot(pts[:, 0] - cx, pts[:, 1] - cy) - r
+    dz = pts[:, 2] - z_mid
+    off = np.hypot(pts[:, 0] - cx - lean[0] * dz, pts[:, 1] - cy - lean[1] * dz) - r
     tolerance = c.noise_factor * c.noise_m + c.lean_tolerance * np.abs(h - 1.3)
     on_surface = np.abs(off) <= tolerance
     if np.mean(off < -tolerance) > c.max_inside_fraction:
-        return "inner_circle_not_empty"
+        return "inner_circle_not_empty", pts[on_surface]
     if on_surface.mean() < c.min_column_inliers or np.ptp(h[on_surface]) < c.min_column_span_m:
-        return "not_a_column"
-    return None
+        return "not_a_column", pts[on_surface]
+    return None, pts[on_surface]
+
+
+def _drift(xy: np.ndarray, dz: np.ndarray) -> tuple[float, float]:
+    """The least-squares drift (dx/dz, dy/dz) of points xy (N, 2) m with height dz (N,) m."""
+    dz = dz - dz.mean()
+    lean = (dz @ (xy - xy.mean(axis=0))) / max(float(dz @ dz), 1e-12)
+    return (float(lean[0]), float(lean[1])) if np.all(np.isfinite(lean)) else (0.0, 0.0)
+
+
+def _upright(xy: np.ndarray, z: np.ndarray, c: LidarStemConfig
+              ) -> tuple[np.ndarray, tuple[float, float], tuple[float, float, float, float]]:
+    """The cluster's points moved onto a vertical axis at their median height, the lean
+    (dx/dz, dy/dz) that did it, and their Kasa circle. The lean is the least-squares drift of
+    the points with height, taken only where it brings them closer to one circle (rms cut to
+    ``lean_rms_ratio``): a stem seen partly occluded drifts with height too, without leaning."""
+    circle = kasa_circle(xy)
+    dz = z - float(np.median(z))
+    lean = _drift(xy, dz)
+    if lean == (0.0, 0.0):
+        return xy, lean, circle
+    upright = xy - dz[:, None] * np.array(lean)
+    leaned = kasa_circle(upright)
+    if leaned[3] < c.lean_rms_ratio * circle[3]:
+        return upright, lean, leaned
+    return xy, (0.0, 0.0), circle
 
 
 def _check(
     pts: np.ndarray, sensors: np.ndarray, c: LidarStemConfig
-) -> str | tuple[float, float, float]:
+) -> str | tuple[float, float, float, tuple[float, float], float]:
+    """A band cluster's rejection reason, or its circle (cx, cy, r m at the points' median
+    height), lean (dx/dz, dy/dz) and that height (m)."""
     xy = pts[:, :2]
     centroid = xy.mean(axis=0)
     if np.max(np.hypot(*(xy - centroid).T)) > c.max_dbh_m / 2 + 0.05:
         return "too_wide"
     z = pts[:, 2]
-    if np.ptp(z) < c.min_height_span_m:
+    # one ring (the rest of the band hidden, as undergrowth does): no lean or halves to test,
+    # the column check decides
+    one_ring = np.ptp(z) < c.min_height_span_m
+    if one_ring:
+        lean, (cx, cy, r, rms) = (0.0, 0.0), kasa_circle(xy)
+    else:
+        xy, lean, (cx, cy, r, rms) = _upright(xy, z, c)
+    if np.hypot(*lean) > np.tan(np.deg2rad(c.max_lean_deg)):
         return "not_vertical"
-    cx, cy, r, rms = kasa_circle(xy)
+    centroid = xy.mean(axis=0)
     if not (c.min_radius_m <= r <= c.max_radius_m):
         return "radius_implausible"
     if rms > min(max(c.max_residual_ratio * r, c.noise_factor * c.noise_m), c.max_residual_m):
         return "not_an_arc"
-    z_med = np.median(z)
+    z_med = float(np.median(z))
     low, high = z <= z_med, z > z_med
-    if low.any() and high.any():
-        lean = np.hypot(*(xy[low].mean(axis=0) - xy[high].mean(axis=0)))
-        if lean > c.max_lean_offset_m + c.lean_radius_ratio * r:
+    if not one_ring and low.any() and high.any():
+        wander = np.hypot(*(xy[low].mean(axis=0) - xy[high].mean(axis=0)))
+        if wander > c.max_lean_offset_m + c.lean_radius_ratio * r:
             return "not_vertical"
     # the centre must lie behind the visible surface, seen from the sensor
     sensor = sensors[:, :2].mean(axis=0)
@@ -170,4 +227,4 @@ def _check(
     to_points = centroid - sensor
     if np.linalg.norm(to_centre) < np.linalg.norm(to_points):
         return "concave_arc"
-    return cx, cy, r
+    return cx, cy, r, lean, z_med

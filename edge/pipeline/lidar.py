@@ -182,7 +182,7 @@ class LidarIntake:
             t_first, t_last = int(t.min()), int(t.max())
         else:
             t_first, t_last = int(t_all.min()), int(t_all.max())
-        self.ground.add_scan(xyz)
+        self.ground.add_scan(xyz, origin)
         mid = (t_first + t_last) // 2
         if at_mid is None or mid != mid_all:
             at_mid = self.track.at(np.array([mid]))

@@ -233,5 +233,6 @@ def stem_points(
             box_size_px=cand.box_size_px if from_camera else None,
             source="camera" if from_camera else "lidar",
             sweep=job.sweep[cand.index],
+            lean=cand.lean,
         ))
     return points

@@ -73,6 +73,7 @@ class SimConfig:
     dbh_mean_cm: float = 28.0
     dbh_sd_cm: float = 12.0
     tall_undergrowth_fraction: float = 0.3
+    max_lean_deg: float = 5.0
     progress: bool = False
 
 
@@ -100,6 +101,8 @@ def _validate(cfg: SimConfig) -> None:
         raise InputError(f"--seconds must be > 0, got {cfg.seconds}")
     if cfg.seed < 0:
         raise InputError(f"--seed must be >= 0, got {cfg.seed}")
+    if not 0 <= cfg.max_lean_deg <= 30:
+        raise InputError(f"--max-lean-deg must be within 0-30, got {cfg.max_lean_deg}")
     if cfg.n_trees < 0:
         raise InputError(f"--trees must be >= 0, got {cfg.n_trees}")
     if not 0 <= cfg.lane < cfg.n_lanes:
@@ -231,6 +234,7 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
     scene = make_scene(
         cfg.seed, n_trees=cfg.n_trees, n_lanes=cfg.n_lanes, dbh_mean_cm=cfg.dbh_mean_cm,
         dbh_sd_cm=cfg.dbh_sd_cm, tall_undergrowth_fraction=cfg.tall_undergrowth_fraction,
+        max_lean_deg=cfg.max_lean_deg,
     )
     speed = SpeedProfile() if cfg.stops else SpeedProfile(stop_every_s=0.0)
     traj = Trajectory(scene, cfg.lane, cfg.seconds, generator(cfg.seed, "trajectory", cfg.lane),
