@@ -183,11 +183,11 @@ def extreme_points_diameter(
     rings come from (their azimuth quantisation phases are independent). Raises MeasureError
     without a usable ring.
     """
-    radii, centres, steps, halves, fronts, dists, n_central, widen = _ring_silhouettes(widening,
+    radii, centres, steps, halves, fronts, dists, n_central, widen = _ring_silhouettes(
         np.asarray(xy, float), np.asarray(sensor_xy, float), np.asarray(rings),
         np.asarray(centre_guess, float), range_sigma_m, beam_divergence_rad, beam_exit_width_m,
         min_ring_points,
-        np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float))
+        np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float), widening)
     if not len(radii):
         raise MeasureError("no ring with enough points for the extreme-points diameter")
     # a ring cut by an occluder or by the end of the stem sees a narrower silhouette, never a
@@ -245,8 +245,8 @@ def _ring_runs(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return order, starts, np.diff(np.concatenate([starts, [len(order)]]))
 
 
-def _ring_silhouettes(widening, xy, sensor_xy, rings, centre_guess, range_sigma_m,
-                      beam_divergence_rad, beam_exit_width_m, min_ring_points, occ):
+def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_divergence_rad,
+                      beam_exit_width_m, min_ring_points, occ, widening=0.5):
     """Each usable ring's silhouette estimate (see extreme_points_diameter), all rings at once:
     (radius, centre (2,), azimuth step, half-width, front range, centre distance, central
     points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
