@@ -6,7 +6,8 @@ Stages (the names of StemObservation.budget / position_budget):
 - footprint: the beam footprint's widening of a stem's silhouette sides (edge samples off the
   surface, the extreme points' edges: a return fires while any part of the footprint clips the
   stem; DBH only, its share of the centre stays in lidar). The widening lies in [0, w] and is
-  corrected by its midpoint; each reading books the largest variance a distribution on that
+  corrected by footprint_widening x w (MeasureConfig; the midpoint by default, see
+  edge.measure.extreme); each reading books the largest variance a distribution on that
   interval can have, w^2 / 4, all of it systematic (FOOTPRINT_COMMON = 1): how much of the
   footprint has to clip the stem before the return fires is a matter of the sensor's detection
   threshold, the bark's reflectivity and the range, which a stem's readings share. Booked as
@@ -64,7 +65,6 @@ __all__ = [
     "psd",
     "segmentation_terms",
     "shape_moment_tables",
-    "shape_rel_cov",
     "shape_rel_terms",
     "view_cov",
 ]
@@ -147,12 +147,6 @@ def shape_rel_terms(kind_a: str, kind_b: str, arc_deg: float, harmonic_rms) -> n
     if "extreme" in (kind_a, kind_b):
         return tau2 * _interp(SHAPE_CX, arc_deg)
     return tau2 * _interp(SHAPE_CC, arc_deg)
-
-
-def shape_rel_cov(kind_a: str, kind_b: str, arc_deg: float, harmonic_rms) -> float:
-    """Covariance of the relative shape errors of two candidates: shape_rel_terms summed over
-    the harmonics."""
-    return float(shape_rel_terms(kind_a, kind_b, arc_deg, harmonic_rms).sum())
 
 
 def excess_residual_m(residual_rms_m: float, nominal_rms_m: float, dof: float) -> float:
