@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -52,6 +53,37 @@ def test_algebraic_fits_reject_collinear_points():
         algebraic_fit(xy[:2])
     with pytest.raises(MeasureError):
         algebraic_fit(arc(0, 0, 1, 0, 2), "nonsense")
+
+
+def _taubin_by_generalised_eigenproblem(xy):
+    """Taubin's definition (Chernov 2010, 5.9): on centred data, the eigenvector of the
+    moments M of (z, x, y, 1) for the smallest non-negative eigenvalue of M a = eta N a, with
+    N = diag(4 mean z, 1, 1, 0); the circle of A z + B x + C y + D = 0."""
+    mean = xy.mean(axis=0)
+    p = xy - mean
+    z = (p**2).sum(axis=1)
+    design = np.column_stack([z, p, np.ones(len(p))])
+    vals, vecs = scipy.linalg.eig(design.T @ design / len(p), np.diag([4 * z.mean(), 1, 1, 0]))
+    vals = np.real(vals)
+    ok = np.isfinite(vals) & (vals > -1e-12)
+    k = np.flatnonzero(ok)[np.argmin(vals[ok])]
+    a, b, c, d = np.real(vecs[:, k])
+    cx, cy = -b / (2 * a), -c / (2 * a)
+    return cx + mean[0], cy + mean[1], np.sqrt((b * b + c * c - 4 * a * d) / (4 * a * a))
+
+
+@pytest.mark.parametrize("r, span_deg, noise", [(0.1, 90, 0.005), (0.3, 150, 0.01),
+                                                (0.05, 300, 0.003), (0.2, 60, 0.02)])
+def test_taubin_svd_form_is_the_generalised_eigenproblem_solution(r, span_deg, noise):
+    """fit_taubin (Chernov's SVD form) gives the circle of Taubin's generalised eigenproblem on
+    noisy, partial arcs, where the fits differ from the true circle and from each other's
+    approximations (Kasa's is far off on the short arcs)."""
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        xy = arc(5.0, -3.0, r, rng.uniform(0, 2 * np.pi), np.radians(span_deg), n=40)
+        xy += rng.normal(0, noise, xy.shape)
+        reference = np.array(_taubin_by_generalised_eigenproblem(xy))
+        assert np.abs(np.array(fit_taubin(xy)) - reference).max() < 1e-9
 
 
 @pytest.mark.parametrize("r, span_deg", [(0.1, 90), (0.05, 180), (0.2, 120), (0.4, 300)])

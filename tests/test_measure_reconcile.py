@@ -47,6 +47,36 @@ def test_fully_correlated_errors_are_not_averaged_down():
     assert rec.sigma == pytest.approx(0.5, rel=0.01)  # not 0.5 / sqrt(2)
 
 
+@pytest.mark.parametrize("k", [2, 3, 4])
+def test_chi2_is_the_generalised_least_squares_statistic(k):
+    """The gate's chi-square with correlated candidates is v'C^-1 v - (1'C^-1 v)^2 / 1'C^-1 1,
+    the statistic of "all equal" under the full covariance."""
+    rng = np.random.default_rng(k)
+    for _ in range(20):
+        a = rng.normal(size=(k, k))
+        cov = a @ a.T + 0.05 * np.eye(k)
+        values = 30 + rng.normal(size=k) * 0.3
+        inv, one = np.linalg.inv(cov), np.ones(k)
+        gls = values @ inv @ values - (one @ inv @ values) ** 2 / (one @ inv @ one)
+        stat = reconcile_chi2([str(i) for i in range(k)], values, cov, alpha=1e-12).chi2
+        assert stat == pytest.approx(gls, rel=1e-9, abs=1e-9)
+
+
+def test_chi2_of_strongly_correlated_candidates_does_not_jump_with_rounding():
+    """A circle and an extreme-points candidate whose errors are 93 % correlated (a reading of
+    the simulator's bench drive): their chi-square is d^2 / var(d), whatever the last bits of
+    the covariance (a pseudo-inverse with a cut-off gave up to 17 % more for 3 in 10 roundings
+    at the 1e-13 level, and the observation's sigma with it)."""
+    values = np.array([40.40573167, 38.70634202])
+    cov = np.array([[25.64338353, 22.37464031], [22.37464031, 20.50281546]])
+    exact = (values[0] - values[1]) ** 2 / (cov[0, 0] + cov[1, 1] - 2 * cov[0, 1])
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        c = cov * (1 + 1e-13 * rng.standard_normal())
+        v = values * (1 + 1e-13 * rng.standard_normal())
+        assert reconcile_chi2(["circle", "extreme"], v, c).chi2 == pytest.approx(exact, rel=1e-8)
+
+
 def test_chi2_gate_drops_the_outlier_of_three():
     rec = reconcile_chi2(["a", "b", "c"], np.array([30.0, 30.4, 36.0]), np.array([0.5, 0.4, 0.6]))
     assert rec.rejected == ("c",)

@@ -64,34 +64,42 @@ def fit_kasa(xy: np.ndarray) -> tuple[float, float, float]:
     return _from_algebraic(np.array([1.0, d, e, f]), mean, _spread(p))
 
 
-def _generalised_fit(xy: np.ndarray, constraint: str) -> tuple[float, float, float]:
+def fit_pratt(xy: np.ndarray) -> tuple[float, float, float]:
+    """Pratt fit (constraint B^2 + C^2 - 4AD = 1). Returns (cx, cy, r) m."""
     xy = _check_xy(xy)
     mean = xy.mean(axis=0)
     p = xy - mean
-    z = (p**2).sum(axis=1)
-    design = np.column_stack([z, p, np.ones(len(p))])
+    design = np.column_stack([(p**2).sum(axis=1), p, np.ones(len(p))])
     moments = design.T @ design / len(p)
-    if constraint == "pratt":
-        cmat = np.array([[0, 0, 0, -2], [0, 1, 0, 0], [0, 0, 1, 0], [-2, 0, 0, 0]], float)
-    else:  # taubin, on centred data
-        cmat = np.diag([4 * z.mean(), 1.0, 1.0, 0.0])
+    cmat = np.array([[0, 0, 0, -2], [0, 1, 0, 0], [0, 0, 1, 0], [-2, 0, 0, 0]], float)
     vals, vecs = scipy.linalg.eig(moments, cmat)
     vals = np.real(vals)
     ok = np.isfinite(vals) & (vals > -1e-12 * max(1.0, np.abs(moments).max()))
     if not np.any(ok):
-        raise MeasureError(f"{constraint} circle fit found no admissible eigenvalue")
+        raise MeasureError("pratt circle fit found no admissible eigenvalue")
     k = np.flatnonzero(ok)[np.argmin(vals[ok])]
     return _from_algebraic(np.real(vecs[:, k]), mean, _spread(p))
 
 
-def fit_pratt(xy: np.ndarray) -> tuple[float, float, float]:
-    """Pratt fit (constraint B^2 + C^2 - 4AD = 1). Returns (cx, cy, r) m."""
-    return _generalised_fit(xy, "pratt")
-
-
 def fit_taubin(xy: np.ndarray) -> tuple[float, float, float]:
-    """Taubin fit (gradient-weighted algebraic). Returns (cx, cy, r) m; the best initialiser."""
-    return _generalised_fit(xy, "taubin")
+    """Taubin fit (gradient-weighted algebraic). Returns (cx, cy, r) m; the best initialiser.
+
+    Chernov's SVD form: on centred data with z = x^2 + y^2, the right singular vector of
+    [(z - mean z) / (2 sqrt(mean z)), x, y] of the smallest singular value is the solution of
+    the Taubin eigenproblem (A scaled by 2 sqrt(mean z), D = -A mean z), without a generalised
+    eigensolver."""
+    xy = _check_xy(xy)
+    mean = xy.mean(axis=0)
+    p = xy - mean
+    z = (p**2).sum(axis=1)
+    z_mean = float(z.mean())
+    if z_mean <= 0:
+        raise MeasureError("algebraic circle fit degenerated to a point (coincident points)")
+    root = 2 * np.sqrt(z_mean)
+    design = np.column_stack([(z - z_mean) / root, p])
+    a0, b, c = np.linalg.svd(design, full_matrices=False)[2][-1]
+    big_a = a0 / root
+    return _from_algebraic(np.array([big_a, b, c, -z_mean * big_a]), mean, _spread(p))
 
 
 def _check_on_circle(xy: np.ndarray, c: tuple[float, float, float]) -> tuple[float, float, float]:

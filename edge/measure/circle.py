@@ -24,7 +24,6 @@ from edge.measure.algebraic import (
     ransac_circle,
 )
 from edge.measure.algebraic import _from_algebraic as _from_algebraic  # re-exported
-from edge.measure.algebraic import _generalised_fit as _generalised_fit  # re-exported
 from edge.measure.algebraic import _spread as _spread  # re-exported
 from edge.measure.arrays import median
 from edge.measure.errors import MeasureError

@@ -44,18 +44,20 @@ def _inverse_variance(values: np.ndarray, cov: np.ndarray) -> tuple[float, float
 
 
 def _chi2(values: np.ndarray, cov: np.ndarray) -> float:
+    """The candidates' chi-square of "all equal": the generalised least-squares statistic, from
+    their k - 1 differences to the last one, d = L v with L = [I, -1], and its covariance
+    L C L': d' (L C L')^-1 d. Any full set of differences gives the same value; a solve needs no
+    cut-off, where the pseudo-inverse of the residuals' singular covariance did (its null
+    eigenvalue, zero up to rounding, fell on either side of the cut for strongly correlated
+    candidates, and the chi-square jumped with the last bits of the covariance)."""
     if len(values) < 2:
         return 0.0
-    m, _, w = _inverse_variance(values, cov)
-    k = len(values)
-    proj = np.eye(k) - np.outer(np.ones(k), w)
-    resid = values - m
-    # the residuals' covariance is singular (they sum to 0 under w): its pseudo-inverse, from
-    # its eigendecomposition (symmetric; np.linalg.pinv's cut-off, a third of its time)
-    vals, vecs = np.linalg.eigh(proj @ cov @ proj.T)
-    cut = k * np.finfo(float).eps * np.abs(vals).max()
-    inv = np.divide(1.0, vals, out=np.zeros(k), where=np.abs(vals) > cut)
-    return float(resid @ ((vecs * inv) @ vecs.T) @ resid)
+    d = values[:-1] - values[-1]
+    s = cov[:-1, :-1] - cov[:-1, -1:] - cov[-1:, :-1] + cov[-1, -1]
+    try:
+        return float(d @ np.linalg.solve(s, d))
+    except np.linalg.LinAlgError:  # candidates with identical errors: their differences are exact
+        return float(d @ np.linalg.pinv(s) @ d)
 
 
 def _prepare(names, values, cov):
