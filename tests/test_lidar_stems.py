@@ -64,6 +64,15 @@ def test_kasa_recovers_a_full_circle() -> None:
     a = np.linspace(0, 2 * np.pi, 50, endpoint=False)
     cx, cy, r, rms = kasa_circle(np.stack([3 + 0.2 * np.cos(a), -1 + 0.2 * np.sin(a)], 1))
     assert (cx, cy, r) == pytest.approx((3, -1, 0.2), abs=1e-9) and rms < 1e-9
+    # a 60 deg arc, 2 mm noise: the algebraic fit of a partial arc, near the true circle
+    rng = np.random.default_rng(3)
+    a = np.linspace(0.5, 0.5 + np.pi / 3, 30)
+    xy = np.stack([10 + 0.15 * np.cos(a), 20 + 0.15 * np.sin(a)], 1) + rng.normal(0, 0.002, (30, 2))
+    cx, cy, r, rms = kasa_circle(xy)
+    assert (cx, cy, r) == pytest.approx((10, 20, 0.15), abs=0.02) and rms < 0.004
+    # points on a line (a wall, a log seen end-on) have no circle: an infinite radius
+    line = np.stack([np.linspace(0, 1, 20), 0.5 * np.linspace(0, 1, 20)], 1)
+    assert kasa_circle(line)[2] == float("inf")
 
 
 def test_ground_map_follows_the_terrain_under_clutter() -> None:
