@@ -63,7 +63,7 @@ def test_chi2_is_the_generalised_least_squares_statistic(k):
 
 
 def test_chi2_of_strongly_correlated_candidates_does_not_jump_with_rounding():
-    """A circle and an extreme-points candidate whose errors are 93 % correlated (a reading of
+    """A circle and an extreme-points candidate whose errors are 98 % correlated (a reading of
     the simulator's bench drive): their chi-square is d^2 / var(d), whatever the last bits of
     the covariance (a pseudo-inverse with a cut-off gave up to 17 % more for 3 in 10 roundings
     at the 1e-13 level, and the observation's sigma with it)."""
