@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.stats import t as student_t
+from scipy.special import stdtrit  # Student's t quantile (t.ppf) without importing scipy.stats
 
 from edge.measure.types import StemObservation
 
@@ -214,7 +214,7 @@ def estimate_heading(trees: list[HeadingSums]) -> HeadingEstimate | None:
     k = len(a)
     scatter = float(np.sum(a * (b / a - theta) ** 2) / (k - 1))
     # the scatter of a few trees is itself uncertain: Student's t over the normal's 1.96
-    small = float(student_t.ppf(0.975, k - 1)) / 1.959964
+    small = float(stdtrit(k - 1, 0.975)) / 1.959964
     sigma = math.hypot(small * math.degrees(math.sqrt(max(scatter, 1.0) / a.sum())),
                        SIGMA_FLOOR_DEG)
     return HeadingEstimate(-math.degrees(theta), sigma, len(a), int(n.sum()))

@@ -8,7 +8,7 @@ scan is z_i = s + b + e_i, where e_i ~ N(0, R_i) is independent between scans (t
 DBH, a slowly drifting RTK bias, the extrinsic calibration). Position and DBH errors are taken as
 uncorrelated.
 
-- A Kalman filter (filterpy's ``predict`` and ``update``; the track keeps only x and P) with
+- A Kalman filter (edge.fusion.kalman; the track keeps only x and P) with
   F = I (a stem does not move) and a small process noise
   Q = diag(qp^2, qp^2, qd^2) * dt (``process_sigma_*`` per sqrt(second) of observation time) is
   updated with the RANDOM covariances (edge.fusion.observation.filter_noise: in the DBH also the
@@ -35,9 +35,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from filterpy.kalman import predict as kf_predict
-from filterpy.kalman import update as kf_update
 
+from edge.fusion import kalman
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
 from edge.fusion.estimate import TrackStatus, TreeEstimate
@@ -54,8 +53,6 @@ from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
 _NS = 1_000_000_000
-#: the static model's transition and the direct observation of the state
-_EYE3 = np.eye(3)
 
 
 class Track:
@@ -232,9 +229,9 @@ class Track:
         add its systematic part to the floor, advance the lifecycle (gnss_bias_cov_en,
         antenna_en, yaw_rad: see :meth:`start`; a track started without a GNSS-bias covariance
         keeps no drift moments)."""
-        x, p = kf_predict(self._x, self._p, F=_EYE3, Q=self.process_noise(obs.t_ns, config))
+        x, p = kalman.predict(self._x, self._p, self.process_noise(obs.t_ns, config))
         r = filter_noise(obs)
-        self._x, self._p = kf_update(x, p, observation_vector(obs), R=r, H=_EYE3)
+        self._x, self._p = kalman.update(x, p, observation_vector(obs), r)
         s = systematic_covariance(obs)
         self.floor_sums.add(obs, r, s)
         if self.drift is not None:

@@ -43,7 +43,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)
 
 from edge.fusion.assignment import assign
 from edge.fusion.config import FusionConfig
@@ -80,8 +80,8 @@ class TreeMap:
 
     def __init__(self, config: FusionConfig | None = None) -> None:
         self.config = config or FusionConfig()
-        self.gate_d2 = float(chi2.ppf(self.config.gate_probability, 3))
-        self.merge_d2 = float(chi2.ppf(self.config.merge_probability, 3))
+        self.gate_d2 = float(2 * gammaincinv(1.5, self.config.gate_probability))
+        self.merge_d2 = float(2 * gammaincinv(1.5, self.config.merge_probability))
         self._tracks: dict[int, Track] = {}
         self._grid = TrackGrid(self.config.search_radius_m)
         self.next_id = 1
@@ -99,7 +99,7 @@ class TreeMap:
         self._tentative: set[int] = set()
         #: track id -> (n_obs, its own tau, informative): derived from the track, never stored
         self._tau_cache: dict[int, tuple[int, float, bool]] = {}
-        self.overlap_d2 = float(chi2.ppf(self.config.merge_probability, 1))
+        self.overlap_d2 = float(2 * gammaincinv(0.5, self.config.merge_probability))
 
     # -- state access (used by the store) -------------------------------------------------------
     def tracks(self) -> list[Track]:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.stats import chi2
+from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)
 
 from edge.fusion.estimate import TreeEstimate
 from edge.mesh.config import MeshConfig
@@ -120,7 +120,7 @@ def reconcile(snapshot: Snapshot, config: MeshConfig) -> Consensus:
         return Consensus([], [])
     v = to_values(snapshot.records, snapshot.base_ns)
     z = np.column_stack([v.east_m, v.north_m])
-    gate_d2 = float(chi2.ppf(config.gate_probability, 3))
+    gate_d2 = float(2 * gammaincinv(1.5, config.gate_probability))
     offsets = np.zeros((n_units, 2))
     sol: Solution | None = None
     label = np.zeros(len(z), dtype=np.int64)

@@ -47,7 +47,7 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.descriptor import Descriptor
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.writer import CompressionType, Writer
-from scipy.stats import chi2
+from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p)
 
 from edge import __version__
 from edge.fusion.estimate import TreeEstimate
@@ -61,7 +61,7 @@ BREAST_HEIGHT_M = 1.3
 STEM_HEIGHT_M = 0.3  # drawn height of the breast-height cylinder (m)
 ELLIPSE_POINTS = 48
 #: the squared Mahalanobis radius of the 95 % ellipse (chi-square, 2 dof)
-ELLIPSE_95_D2 = float(chi2.ppf(0.95, 2))
+ELLIPSE_95_D2 = float(2 * gammaincinv(1.0, 0.95))
 #: data time between two scene updates in a replay (s)
 SCENE_INTERVAL_S = 1.0
 
