@@ -8,7 +8,9 @@
   one inference on the input a 1280x800 frame gets (640x416 for the dynamic-input model) and of
   a whole ``detect`` on that frame (letterbox, decoding, NMS);
 - replay: the real-time factor of the whole pipeline over a simulated recording with the camera
-  path off and on, measurement cost per observation, and the peak resident memory.
+  path off and on, and the measurement cost per observation;
+- peak_rss_mb: the peak resident memory of this process over all of the above (the replays'
+  window workers and the simulator of the bench drive run in child processes).
 """
 
 from __future__ import annotations
@@ -117,15 +119,25 @@ def _replay_figures(recording: Path, out: Path, camera: bool) -> dict[str, Any]:
     }
 
 
+#: the bench drive, simulated in a child process so that the simulator's memory (its camera
+#: renderer) stays out of this process's peak RSS
+_SIMULATE = ("import sys; from pathlib import Path; from edge.sim.run import SimConfig, simulate; "
+             "simulate(Path(sys.argv[1]), SimConfig(seed=3, seconds=float(sys.argv[2]), "
+             "labels=False))")
+
+
 def bench_replay_figures(seconds: float = 20.0) -> dict[str, Any]:
     """One simulated drive (camera on, 10 fps) replayed with the camera path off and on."""
-    from edge.sim.run import SimConfig, simulate
+    import subprocess
+    import sys
 
     with tempfile.TemporaryDirectory(prefix="edge-bench-") as tmp:
-        sim = simulate(Path(tmp) / "sim", SimConfig(seed=3, seconds=seconds, labels=False))
+        sim = Path(tmp) / "sim"
+        subprocess.run([sys.executable, "-c", _SIMULATE, str(sim), str(seconds)], check=True)
+        recording = sim / "recording.mcap"
         figures: dict[str, Any] = {"data_s": seconds}
-        figures["camera_off"] = _replay_figures(sim.recording, Path(tmp) / "off", False)
-        figures["camera_on"] = _replay_figures(sim.recording, Path(tmp) / "on", True)
+        figures["camera_off"] = _replay_figures(recording, Path(tmp) / "off", False)
+        figures["camera_on"] = _replay_figures(recording, Path(tmp) / "on", True)
     return figures
 
 
