@@ -8,7 +8,8 @@
   one inference on the input a 1280x800 frame gets (640x416 for the dynamic-input model) and of
   a whole ``detect`` on that frame (letterbox, decoding, NMS);
 - replay: the real-time factor of the whole pipeline over a simulated recording with the camera
-  path off and on, and the measurement cost per observation;
+  path off and on, and the measurement and fusion cost per tree of the inventory (and the
+  measurement's per observation);
 - peak_rss_mb: the peak resident memory of this process over all of the above (the replays'
   window workers and the simulator of the bench drive run in child processes).
 """
@@ -104,8 +105,12 @@ def _replay_figures(recording: Path, out: Path, camera: bool) -> dict[str, Any]:
 
     cpu0, child0 = time.process_time(), children_cpu_s()
     report = run_replay(recording, out, camera=camera, progress=False, fresh=True).report
-    n_obs = report["counts"]["observations"]
-    measure = report["timings_s"].get("measure", {}).get("total", 0.0)
+    n_obs, n_trees = report["counts"]["observations"], report["counts"]["trees_confirmed"]
+    seconds = {k: v["total"] for k, v in report["timings_s"].items()}
+
+    def ms_per(stage: str, n: int) -> float | None:
+        return 1000 * seconds.get(stage, 0.0) / n if n else None
+
     return {
         "wall_s": report["wall_s"],
         "realtime_factor": report["realtime_factor"],
@@ -114,8 +119,13 @@ def _replay_figures(recording: Path, out: Path, camera: bool) -> dict[str, Any]:
         "cpu_s_main": time.process_time() - cpu0,
         "cpu_s_workers": children_cpu_s() - child0,
         "observations": n_obs,
-        "measure_ms_per_observation": 1000 * measure / n_obs if n_obs else None,
-        "stage_seconds": {k: v["total"] for k, v in report["timings_s"].items()},
+        "trees": n_trees,
+        # a tree's cost over the drive: the breast-height measurement of all its readings (the
+        # candidates that were rejected included), and their fusion into the map
+        "measure_ms_per_observation": ms_per("measure", n_obs),
+        "measure_ms_per_tree": ms_per("measure", n_trees),
+        "fusion_ms_per_tree": ms_per("fusion", n_trees),
+        "stage_seconds": seconds,
     }
 
 
