@@ -1,13 +1,14 @@
 """The fast paths of the replay give exactly what the straightforward code gives: the direct CDR
-decoder vs mcap_ros2's dynamic one, the chunk parser vs mcap's, the vectorised ground map vs a
-per-cell reference, the deskew's shared pose query vs ``PoseTrack.at``, and the window stage in a
-worker process, or in parts here and there, vs in-process (the whole pipeline, byte-identical
-inventory and counters)."""
+decoder and encoder vs mcap_ros2's dynamic ones, the chunk parser vs mcap's, the vectorised
+ground map vs a per-cell reference, the deskew's shared pose query vs ``PoseTrack.at``, and the
+window stage in a worker process, or in parts here and there, vs in-process (the whole pipeline,
+byte-identical inventory and counters)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import struct
 from collections import Counter
 from pathlib import Path
 
@@ -63,8 +64,28 @@ def _roundtrip_cases():
 
 
 def _cdr(name: str, ros: dict) -> bytes:
-    """The CDR bytes the Recorder writes."""
+    """mcap_ros2's dynamic CDR encoding (what the Recorder wrote before edge.recording.fastcdr's
+    encoders)."""
     return serialize_dynamic(name, s.DEFINITIONS[name])[name](ros)
+
+
+@pytest.mark.parametrize("msg", _roundtrip_cases(), ids=lambda m: type(m).__name__)
+def test_the_direct_encoder_writes_what_the_dynamic_one_writes(msg) -> None:
+    (topic, ros), = layout.to_ros(msg)
+    name = layout.TOPIC_SCHEMAS[topic]
+    assert fastcdr.ENCODERS[name](ros) == _cdr(name, ros)
+
+
+def test_the_direct_encoder_fails_where_the_dynamic_one_fails() -> None:
+    beyond_2038 = (1 << 31) * 1_000_000_000  # the stamp's int32 seconds overflow
+    for msg in (LidarPacket(0, beyond_2038, bytes(1206)), NmeaSentence(0, beyond_2038, b"$GP"),
+                XbusMessage(0, beyond_2038, b"\xfa"), LidarPacket(0, 0, b"x", 70000)):
+        (topic, ros), = layout.to_ros(msg)
+        name = layout.TOPIC_SCHEMAS[topic]
+        with pytest.raises(struct.error):
+            _cdr(name, ros)
+        with pytest.raises(struct.error):
+            fastcdr.ENCODERS[name](ros)
 
 
 @pytest.mark.parametrize("msg", _roundtrip_cases(), ids=lambda m: type(m).__name__)

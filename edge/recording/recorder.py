@@ -25,7 +25,7 @@ from mcap_ros2._dynamic import serialize_dynamic
 from drivers.messages import RawMessage
 from edge import __version__
 from edge.config import RecordingConfig
-from edge.recording import layout
+from edge.recording import fastcdr, layout
 from edge.recording.schemas import DEFINITIONS
 
 _COMPRESSION = {
@@ -85,7 +85,8 @@ class Recorder:
             schema_id = self._writer.register_schema(schema_name, "ros2msg", text.encode())
             channel_id = self._writer.register_channel(topic, "cdr", schema_id)
             self._channels[topic] = channel_id
-            self._encoders[topic] = serialize_dynamic(schema_name, text)[schema_name]
+            self._encoders[topic] = (fastcdr.ENCODERS.get(schema_name)
+                                     or serialize_dynamic(schema_name, text)[schema_name])
         return channel_id
 
     def push(self, msg: RawMessage) -> None:
