@@ -130,6 +130,45 @@ def test_gaps_and_bad_datagrams_are_counted() -> None:
     assert len(sink.packets) == 5
 
 
+class ArrivalSink(ListSink):
+    """Also notes when each packet reached it (time.time_ns()); the first push stalls."""
+
+    def __init__(self, stall_s: float) -> None:
+        super().__init__()
+        self.first_stall_s = stall_s
+        self.pushed_ns: list[int] = []
+
+    def push(self, msg: LidarPacket) -> None:  # type: ignore[override]
+        self.pushed_ns.append(time.time_ns())
+        super().push(msg)
+        if len(self.packets) == 1:
+            time.sleep(self.first_stall_s)
+
+
+def test_a_packet_read_late_keeps_its_arrival_stamp() -> None:
+    """With the kernel's receive stamps, a packet that waits in the socket buffer while the
+    thread is busy (here: in a sink that stalls) is stamped when it arrived, not when read."""
+    raw, _ = synthetic_packets(2, seed=17)
+    sink = ArrivalSink(stall_s=0.5)
+    with VelodyneUdpSource(sink, host=LOCALHOST, data_port=0, position_port=0) as source:
+        if not source.kernel_stamps:
+            pytest.skip("no SO_TIMESTAMPNS on this platform: stamps are taken when read")
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sender.sendto(raw[0].tobytes(), (LOCALHOST, source.ports[0]))
+        deadline = time.monotonic() + 10
+        while not sink.packets and time.monotonic() < deadline:  # the thread is in the stall
+            time.sleep(0.01)
+        before_ns = time.time_ns()
+        sender.sendto(raw[1].tobytes(), (LOCALHOST, source.ports[0]))
+        after_ns = time.time_ns()
+        sender.close()
+        _wait_until_quiet(lambda: len(sink.packets))
+    assert len(sink.packets) == 2
+    stamp_ns, pushed_ns = sink.packets[1].host_ns, sink.pushed_ns[1]
+    assert before_ns <= stamp_ns <= after_ns + 50_000_000  # loopback delivers within the send
+    assert pushed_ns - stamp_ns > 100_000_000  # it waited out (part of) the 0.5 s stall
+
+
 def test_port_in_use_is_a_typed_error() -> None:
     from drivers.velodyne import UdpSourceError
 

@@ -1,8 +1,10 @@
 """Live Velodyne source: UDP data (2368) and position (8308) packets from the sensor.
 
 One receive thread polls both sockets and pushes every packet to a ``RawSink`` as a
-``LidarPacket`` stamped with the host receive time (``time.time_ns()`` at receipt) and the sensor
-time resolved from the packet's microseconds-past-the-hour stamp. Kernel drops are read exactly
+``LidarPacket`` stamped with the host receive time (the kernel's arrival stamp, Linux
+``SO_TIMESTAMPNS``; elsewhere ``time.time_ns()`` when it is read) and the sensor time resolved
+from the packet's microseconds-past-the-hour stamp: a packet that waits in the socket buffer
+while the thread is busy or has no turn keeps the time it arrived. Kernel drops are read exactly
 from the Linux ``SO_RXQ_OVFL`` ancillary data (the socket's cumulative drop count, delivered with
 each datagram) and, for drops after the last datagram, from ``/proc/net/udp``; where neither is
 available ``kernel_drops_exact`` is False. The socket only ever receives; nothing is sent.
@@ -37,6 +39,9 @@ log = logging.getLogger(__name__)
 
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40 if sys.platform.startswith("linux") else None)
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33 if sys.platform.startswith("linux") else None)
+#: the kernel's receive stamp of each datagram (struct timespec, CLOCK_REALTIME) as ancillary data
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = {16: struct.Struct("=qq"), 8: struct.Struct("=ii")}  # 64-bit, 32-bit time_t
 _MAX_DATAGRAM = 65535
 _GAP_FACTOR = 1.5
 """A stamp step above 1.5 packet periods is a gap (a lost packet or a sensor pause)."""
@@ -95,7 +100,8 @@ class VelodyneUdpSource:
     an ephemeral port (see ``ports`` after ``start``). ``rcvbuf_bytes`` sizes each socket's
     receive buffer for bursts (SO_RCVBUFFORCE where permitted, else SO_RCVBUF, capped by
     net.core.rmem_max; the size obtained is in ``rcvbuf_actual``). ``model`` sets the packet
-    period used for gap counting. Use ``start()``/``stop()`` or a ``with`` block.
+    period used for gap counting. ``kernel_stamps``: whether the kernel stamps each datagram's
+    arrival (else it is stamped when read). Use ``start()``/``stop()`` or a ``with`` block.
     """
 
     def __init__(
@@ -117,6 +123,7 @@ class VelodyneUdpSource:
         self._period_us = BLOCKS_PER_PACKET * table.block_us
         self.counters = UdpCounters()
         self.kernel_drops_exact = SO_RXQ_OVFL is not None
+        self.kernel_stamps = SO_TIMESTAMPNS is not None
         self.rcvbuf_actual: dict[int, int] = {}
         self._sockets: dict[int, socket.socket] = {}
         self._thread: threading.Thread | None = None
@@ -146,6 +153,11 @@ class VelodyneUdpSource:
                     sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
                 except OSError:
                     self.kernel_drops_exact = False
+            if SO_TIMESTAMPNS is not None:
+                try:
+                    sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                except OSError:
+                    self.kernel_stamps = False
             sock.bind((self.host, port))
             sock.setblocking(False)
         except OSError as exc:
@@ -224,7 +236,8 @@ class VelodyneUdpSource:
             poller.register(fd, select.POLLIN)
         assert self._wake_r is not None
         poller.register(self._wake_r, select.POLLIN)
-        ancsize = socket.CMSG_SPACE(4) if SO_RXQ_OVFL is not None else 0
+        ancsize = (socket.CMSG_SPACE(4) if SO_RXQ_OVFL is not None else 0) + (
+            socket.CMSG_SPACE(16) if SO_TIMESTAMPNS is not None else 0)
         while True:
             events = poller.poll(500)
             for fd, _ in events:
@@ -251,14 +264,21 @@ class VelodyneUdpSource:
             except OSError as exc:
                 log.warning("Velodyne UDP receive error on port %d: %s", port, exc)
                 return
-            host_ns = time.time_ns()
+            host_ns = None
             for level, kind, value in ancdata:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if kind == SO_TIMESTAMPNS and len(value) in _TIMESPEC:
+                    sec, nsec = _TIMESPEC[len(value)].unpack(value)
+                    host_ns = sec * 1_000_000_000 + nsec
+                elif kind == SO_RXQ_OVFL and len(value) >= 4:
                     drops = struct.unpack("=I", value[:4])[0]
                     if is_data:
                         counters.kernel_drops_data = max(counters.kernel_drops_data, drops)
                     else:
                         counters.kernel_drops_position = max(counters.kernel_drops_position, drops)
+            if host_ns is None:
+                host_ns = time.time_ns()
             if is_data:
                 if len(data) != PACKET_SIZE:
                     counters.bad_packets += 1
