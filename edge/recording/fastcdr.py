@@ -146,8 +146,8 @@ def encode_velodyne_packet(ros: dict[str, Any]) -> bytes:
 
 def encode_udp_packet(ros: dict[str, Any]) -> bytes:
     st, data = ros["stamp"], bytes(ros["data"])
-    return _CDR_LE + _STAMP_PORT.pack(st["sec"], st["nanosec"], ros["port"]) + \
-        _U32.pack(len(data)) + data
+    return b"".join((_CDR_LE, _STAMP_PORT.pack(st["sec"], st["nanosec"], ros["port"]),
+                     _U32.pack(len(data)), data))
 
 
 def encode_nmea_sentence(ros: dict[str, Any]) -> bytes:
