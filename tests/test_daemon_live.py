@@ -280,6 +280,9 @@ def test_live_daemon_matches_the_replay(recording, tmp_path):
     # status: logged, published through the mesh node while running, final in daemon.json;
     # tree summaries published to the mesh
     assert "status state=running" in text and "signal SIGTERM" in text
+    # the outputs rewritten while running, every outputs_period_s (10 s) of the drive
+    periodic = [line for line in text.splitlines() if "outputs:" in line and "(final)" not in line]
+    assert len(periodic) >= SECONDS / 10 - 2, periodic
     running = [s["daemon"] for s in listener.status if s.get("daemon", {}).get("state")]
     assert running and max(s["rates_hz"]["lidar"] for s in running) > 500
     assert listener.summaries, "no tree summary reached the listener"

@@ -317,6 +317,7 @@ class PipelineWorker:
         """Commit the map to the store and rewrite inventory.csv/.geojson (and, when ``final``,
         report.json)."""
         p = self.pipeline
+        start = time.perf_counter()
         if self._store is not None:
             self._store.save(p.tree_map, cursor=self._cursor())
         if p.site is None:
@@ -350,5 +351,5 @@ class PipelineWorker:
                 "heading_check": p.heading_report(),
             }
             write_report(self.out_dir / "report.json", builder.build(p.tree_map, extra=extra))
-        log.info("outputs: %d trees -> %s%s", len(rows), self.out_dir / "inventory.csv",
-                 " (final)" if final else "")
+        log.info("outputs: %d trees -> %s in %.0f ms%s", len(rows), self.out_dir / "inventory.csv",
+                 1000 * (time.perf_counter() - start), " (final)" if final else "")

@@ -71,13 +71,13 @@ def feature_collection(
         }
         for row in ordered
     ]
-    if ellipses:
-        for row in ordered:
-            ring = ellipse_ring_enu(row)
-            lat, lon, _ = pymap3d.enu2geodetic(ring[:, 0], ring[:, 1], np.zeros(len(ring)), *origin)
-            coords = [
-                [round(float(a), 9), round(float(b), 9)] for a, b in zip(lon, lat, strict=True)
-            ]
+    if ellipses and ordered:
+        # every ring's vertices in one geodetic conversion (pymap3d is elementwise)
+        rings = np.stack([ellipse_ring_enu(row) for row in ordered])  # (trees, vertices + 1, 2)
+        lat, lon, _ = pymap3d.enu2geodetic(rings[..., 0], rings[..., 1],
+                                           np.zeros(rings.shape[:2]), *origin)
+        for row, ring_lon, ring_lat in zip(ordered, lon.tolist(), lat.tolist(), strict=True):
+            coords = [[round(a, 9), round(b, 9)] for a, b in zip(ring_lon, ring_lat, strict=True)]
             coords[-1] = coords[0]
             features.append(
                 {
