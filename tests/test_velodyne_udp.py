@@ -131,17 +131,20 @@ def test_gaps_and_bad_datagrams_are_counted() -> None:
 
 
 class ArrivalSink(ListSink):
-    """Also notes when each packet reached it (time.time_ns()); the first push stalls."""
+    """Also notes when each packet reached it (time.time_ns()); the first push stalls the
+    receive thread for ``stall_s``, and ``stalling`` is set as it starts to."""
 
     def __init__(self, stall_s: float) -> None:
         super().__init__()
         self.first_stall_s = stall_s
         self.pushed_ns: list[int] = []
+        self.stalling = threading.Event()
 
     def push(self, msg: LidarPacket) -> None:  # type: ignore[override]
         self.pushed_ns.append(time.time_ns())
         super().push(msg)
         if len(self.packets) == 1:
+            self.stalling.set()
             time.sleep(self.first_stall_s)
 
 
@@ -155,9 +158,7 @@ def test_a_packet_read_late_keeps_its_arrival_stamp() -> None:
             pytest.skip("no SO_TIMESTAMPNS on this platform: stamps are taken when read")
         sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sender.sendto(raw[0].tobytes(), (LOCALHOST, source.ports[0]))
-        deadline = time.monotonic() + 10
-        while not sink.packets and time.monotonic() < deadline:  # the thread is in the stall
-            time.sleep(0.01)
+        assert sink.stalling.wait(10), "the first packet never reached the sink"
         before_ns = time.time_ns()
         sender.sendto(raw[1].tobytes(), (LOCALHOST, source.ports[0]))
         after_ns = time.time_ns()
