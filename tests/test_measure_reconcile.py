@@ -100,6 +100,26 @@ def test_merged_value_stays_between_the_candidates_and_sigma_shrinks(seed, k):
     assert sum(rec.weights.values()) == pytest.approx(1.0)
 
 
+def test_weight_variances_set_the_weights_but_not_the_gate_or_the_sigma():
+    """A caller's weight variances (measure_stem: a tree's view of the candidates) choose the
+    combination; the chi-square gate and the sigma stay those of the candidates' covariance."""
+    values = np.array([30.0, 31.0, 45.0])
+    cov = np.array([[1.0, 0.3, 0.0], [0.3, 0.5, 0.0], [0.0, 0.0, 0.4]])
+    plain = reconcile_chi2(["circle", "extreme", "slices"], values, cov)
+    wvar = np.array([0.2, 0.6, 1.0])
+    rec = reconcile_chi2(["circle", "extreme", "slices"], values, cov, weight_var=wvar)
+    assert rec.rejected == plain.rejected == ("slices",) and rec.chi2 == plain.chi2
+    w = 1 / wvar[:2] / np.sum(1 / wvar[:2])
+    assert [rec.weights[n] for n in rec.used] == pytest.approx(w)
+    assert rec.value == pytest.approx(w @ values[:2])
+    assert rec.sigma == pytest.approx(np.sqrt(w @ cov[:2, :2] @ w))
+    assert rec.value != pytest.approx(plain.value)
+    with pytest.raises(MeasureError):
+        reconcile_chi2(["a", "b"], values[:2], cov[:2, :2], weight_var=np.array([1.0, 0.0]))
+    with pytest.raises(MeasureError):
+        reconcile_chi2(["a", "b"], values[:2], cov[:2, :2], weight_var=np.array([1.0]))
+
+
 def test_gate_false_rejection_rate_matches_alpha():
     rng = np.random.default_rng(3)
     rejected = 0

@@ -52,6 +52,28 @@ def test_observation_fields_and_budget_add_up():
     assert 0 < obs.arc_deg <= 360 and obs.n_points == len(points.xyz)
 
 
+def test_candidates_are_weighted_for_the_tree_and_one_scan_gives_the_single_reading_weights():
+    """reconcile_scans = 1 weighs the used candidates by their own variances (the single
+    reading's inverse-variance weights); the default weighs them as a tree's fusion of many
+    readings sees them, which moves the value but keeps it between the candidates and keeps the
+    budget that of the combination."""
+    moved = 0
+    for seed in range(6):
+        points, _, _ = observe(seed)
+        one = measure_stem(points, MeasureConfig(reconcile_scans=1))
+        tree = measure_stem(points, MeasureConfig())
+        used = one.based_on.split("+")
+        vals = np.array([one.features[f"{n}_dbh_cm"] for n in used])
+        w = 1 / np.array([one.features[f"{n}_sigma_cm"] for n in used]) ** 2
+        assert one.dbh_cm == pytest.approx(w @ vals / w.sum(), rel=1e-9)
+        assert tree.based_on == one.based_on
+        assert vals.min() - 1e-9 <= tree.dbh_cm <= vals.max() + 1e-9
+        total = np.sqrt(sum(v**2 for v in tree.budget.values()))
+        assert total == pytest.approx(tree.sigma_dbh_cm, rel=1e-9)
+        moved += len(used) > 1 and abs(tree.dbh_cm - one.dbh_cm) > 1e-3
+    assert moved >= 3
+
+
 def test_nan_rows_cost_only_themselves():
     points, _, obs = observe(6)
     xyz = points.xyz.copy()

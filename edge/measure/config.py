@@ -64,6 +64,11 @@ class MeasureConfig:
     # --- reconciliation ---
     reconcile_rule: str = "chi2"  # "chi2" (default) | "paper"
     reconcile_alpha: float = 0.01  # chi-square gate false-rejection probability
+    # the readings a tree's fused DBH averages: the candidates are weighted by their systematic
+    # variance plus their random variance / this (1: the single reading's weights). A tree fuses
+    # 40-150 readings, over which the random parts average out and the systematic ones (the
+    # beam footprint's widening, the outline) do not; values under 1 count as 1
+    reconcile_scans: float = 20.0
     scale_by_disagreement: bool = True  # inflate by the PDG scale factor sqrt(chi2 / dof) > 1
     # --- uncertainty model (documented in edge.measure.uncertainty) ---
     # prior rms relative amplitudes of the harmonics k = 2..5 of real stem sections (ovality,

@@ -7,9 +7,10 @@ Two rules:
 - "chi2" (default): a chi-square consistency gate over all candidates with their full covariance
   (shape errors of different candidates are correlated); while the set is inconsistent at
   false-rejection probability alpha, drop the candidate whose removal leaves the smallest
-  chi-square (ties: the larger sigma); the rest are combined with inverse-variance weights and the
-  variance of that combination is computed with the full covariance (w^T C w), so correlated
-  errors are not averaged down.
+  chi-square (ties: the larger sigma); the rest are combined with inverse-variance weights (of
+  their own variances, or of those the caller gives for the weights) and the variance of that
+  combination is computed with the full covariance (w^T C w), so correlated errors are not
+  averaged down.
 """
 
 from __future__ import annotations
@@ -37,8 +38,12 @@ class Reconciled:
     dof: int
 
 
-def _inverse_variance(values: np.ndarray, cov: np.ndarray) -> tuple[float, float, np.ndarray]:
-    w = 1 / np.diag(cov)
+def _inverse_variance(
+    values: np.ndarray, cov: np.ndarray, weight_var: np.ndarray | None = None
+) -> tuple[float, float, np.ndarray]:
+    """(value, sigma, weights): weights 1 / weight_var (default diag(cov)), normalised; sigma of
+    that combination under the full cov."""
+    w = 1 / (np.diag(cov) if weight_var is None else np.asarray(weight_var, float))
     w = w / w.sum()
     return float(w @ values), float(np.sqrt(max(w @ cov @ w, 0.0))), w
 
@@ -73,11 +78,17 @@ def _prepare(names, values, cov):
 
 
 def reconcile_chi2(
-    names: list[str], values: np.ndarray, cov: np.ndarray, alpha: float = 0.01
+    names: list[str], values: np.ndarray, cov: np.ndarray, alpha: float = 0.01,
+    weight_var: np.ndarray | None = None,
 ) -> Reconciled:
     """The chi-square gate (default rule). cov: (k, k) covariance of the candidates (or a 1-D
-    array of k sigmas for independent ones)."""
+    array of k sigmas for independent ones). weight_var: (k,) variances the inverse-variance
+    weights use instead of diag(cov) (measure_stem: each candidate's variance as a tree's fusion
+    of many readings sees it); the gate and the sigma always use cov."""
     names, values, cov = _prepare(names, values, cov)
+    if weight_var is not None and (np.shape(weight_var) != (len(values),)
+                                   or not np.all(np.asarray(weight_var) > 0)):
+        raise MeasureError("reconcile needs one positive weight variance per candidate")
     keep = list(range(len(values)))
     rejected: list[str] = []
     stat = _chi2(values[keep], cov[np.ix_(keep, keep)])  # of those in keep, kept up to date
@@ -94,7 +105,8 @@ def reconcile_chi2(
         rejected.append(names[best[1]])
         stat = best[0][0]  # the chi-square of the candidates left
     sub = np.ix_(keep, keep)
-    value, sigma, w = _inverse_variance(values[keep], cov[sub])
+    value, sigma, w = _inverse_variance(
+        values[keep], cov[sub], None if weight_var is None else np.asarray(weight_var)[keep])
     return Reconciled(
         value=value,
         sigma=sigma,
@@ -137,11 +149,12 @@ def reconcile_paper(names: list[str], values: np.ndarray, sigmas: np.ndarray) ->
 
 def reconcile(
     names: list[str], values: np.ndarray, cov: np.ndarray, *, rule: str = "chi2",
-    alpha: float = 0.01,
+    alpha: float = 0.01, weight_var: np.ndarray | None = None,
 ) -> Reconciled:
-    """Dispatch: rule "chi2" (default) or "paper" (uses only the diagonal of cov)."""
+    """Dispatch: rule "chi2" (default; weight_var as there) or "paper" (uses only the diagonal
+    of cov, and its own weights)."""
     if rule == "chi2":
-        return reconcile_chi2(names, values, cov, alpha)
+        return reconcile_chi2(names, values, cov, alpha, weight_var)
     if rule == "paper":
         return reconcile_paper(names, values, np.sqrt(np.diag(np.atleast_2d(cov))))
     raise MeasureError(f"unknown reconcile rule {rule!r}; use 'chi2' or 'paper'")
