@@ -110,6 +110,25 @@ def test_geometric_fit_covariance_matches_its_errors_on_noisy_arcs(r, span_deg):
     assert np.all(np.mean(np.abs(z) > 3, axis=0) <= 0.01)
 
 
+@pytest.mark.parametrize("r, span_deg", [(0.15, 60), (0.10, 90)])
+def test_a_short_arc_overestimates_the_radius_by_about_its_variance_over_r(r, span_deg):
+    """The bias measure_stem's weights book as systematic (Candidate.var_bias): over 300 noisy
+    short arcs (1 cm noise) the mean radius error is positive beyond its standard error, so a
+    tree's many readings of one view do not average it away, and of the order of cov_rr / R
+    (measured 1.7-1.9 x; at 90 deg on 15 cm the bias is within two standard errors)."""
+    err, pred = [], []
+    for seed in range(300):
+        rng = np.random.default_rng(seed)
+        xy = arc(3.0, -2.0, r, rng.uniform(0, 6.3), np.radians(span_deg), n=80)
+        xy = xy + rng.normal(0, 0.01, len(xy))[:, None] * (xy - [3.0, -2.0]) / r
+        fit = fit_geometric(xy, np.zeros(len(xy)), 0.0, fit_taubin(xy), np.full(len(xy), 0.01))
+        err.append(fit.radius - r)
+        pred.append(fit.cov[2, 2] / fit.radius)
+    err = np.array(err)
+    assert err.mean() > 2 * err.std() / np.sqrt(len(err))
+    assert 0.5 < err.mean() / np.median(pred) < 3.0
+
+
 def test_robust_fit_ignores_mixed_pixels_a_plain_fit_does_not():
     sensor = np.array([-5.0, 0.0])
     r = 0.2

@@ -31,6 +31,10 @@ class Candidate:
     excess_rel: float  # relative 1-sigma of the outline's excess residual (own, independent)
     cov_lidar: np.ndarray  # m^2 (including the common edge part)
     cov_fit: np.ndarray  # m^2
+    # cm^2, the square of the fit's second-order radius bias on a short arc, cov_rr / R (the
+    # delta method for R = chord^2 / (8 sagitta)): a positive offset every reading of the view
+    # shares, so measure_stem's weights count that much of the random variance as systematic
+    var_bias: float = 0.0
 
 
 def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candidate:
@@ -53,6 +57,7 @@ def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candida
         excess / max(fit.radius, 1e-3),
         cov_lidar + fit.cov_common[:2, :2],
         unc.psd(fit.cov[:2, :2] - cov_lidar),
+        4e4 * (fit.cov[2, 2] / max(fit.radius, 0.02)) ** 2,
     )
 
 

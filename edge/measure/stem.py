@@ -256,15 +256,15 @@ def measure_stem(
     s_edge = np.sqrt([c.var_edge for c in candidates])
     same_circ = ~kinds[:, None] & ~kinds[None, :] & ~np.eye(len(candidates), dtype=bool)
     c_noise += np.where(same_circ, np.outer(s_edge, s_edge), 0.0)
-    # the weights are for the tree's fused DBH, not this reading's: each candidate's random part
-    # (LiDAR noise, fit) counts 1 / reconcile_scans of its variance, its systematic part (shape,
-    # the footprint's common share) all of it; the sigma below is this combination's, under the
-    # full covariance
+    # weights for the tree's fused DBH: a candidate's random variance (LiDAR, fit) counts over
+    # reconcile_scans, its systematic one (shape, footprint, a short arc's radius bias) whole;
+    # the sigma below is this combination's, under the full covariance
     var_sys = np.diag(c_shape) + unc.FOOTPRINT_COMMON * np.array([c.var_edge for c in candidates])
     var_random = np.diag(c_noise + c_shape) - var_sys
+    short_arc = np.minimum([c.var_bias for c in candidates], var_random)
+    weight_var = var_sys + short_arc + (var_random - short_arc) / max(1.0, cfg.reconcile_scans)
     rec = reconcile(names, dbh, c_noise + c_shape, rule=cfg.reconcile_rule,
-                    alpha=cfg.reconcile_alpha,
-                    weight_var=var_sys + var_random / max(1.0, cfg.reconcile_scans))
+                    alpha=cfg.reconcile_alpha, weight_var=weight_var)
     idx = [names.index(n) for n in rec.used]
     w = np.array([rec.weights[n] for n in rec.used])
     used = [candidates[i] for i in idx]
