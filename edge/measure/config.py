@@ -67,7 +67,8 @@ class MeasureConfig:
     # the readings a tree's fused DBH averages: the candidates are weighted by their systematic
     # variance plus their random variance / this (1: the single reading's weights). A tree fuses
     # 40-150 readings, over which the random parts average out and the systematic ones (the
-    # beam footprint's widening, the outline) do not; values under 1 count as 1
+    # beam footprint's widening, the outline, a short arc's radius bias) do not; values under 1
+    # count as 1
     reconcile_scans: float = 20.0
     scale_by_disagreement: bool = True  # inflate by the PDG scale factor sqrt(chi2 / dof) > 1
     # --- uncertainty model (documented in edge.measure.uncertainty) ---
