@@ -12,6 +12,7 @@ from drivers.messages import VELODYNE_DATA_PORT, LidarPacket
 from drivers.velodyne import VelodyneUdpSource, encode_position_packet
 from drivers.velodyne.encoder import HOUR_US
 from drivers.velodyne.synthetic import synthetic_packets
+from drivers.velodyne.udp import SO_TIMESTAMPNS
 
 LOCALHOST = "127.0.0.1"
 REAL_RATE_PPS = 754
@@ -148,14 +149,15 @@ class ArrivalSink(ListSink):
             time.sleep(self.first_stall_s)
 
 
+@pytest.mark.skipif(SO_TIMESTAMPNS is None,
+                    reason="no SO_TIMESTAMPNS on this platform: stamps are taken when read")
 def test_a_packet_read_late_keeps_its_arrival_stamp() -> None:
     """With the kernel's receive stamps, a packet that waits in the socket buffer while the
     thread is busy (here: in a sink that stalls) is stamped when it arrived, not when read."""
     raw, _ = synthetic_packets(2, seed=17)
     sink = ArrivalSink(stall_s=0.5)
     with VelodyneUdpSource(sink, host=LOCALHOST, data_port=0, position_port=0) as source:
-        if not source.kernel_stamps:
-            pytest.skip("no SO_TIMESTAMPNS on this platform: stamps are taken when read")
+        assert source.kernel_stamps  # where the platform has the option, the socket takes it
         sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sender.sendto(raw[0].tobytes(), (LOCALHOST, source.ports[0]))
         assert sink.stalling.wait(10), "the first packet never reached the sink"

@@ -68,7 +68,7 @@ class MeasureConfig:
     # variance plus their random variance / this (1: the single reading's weights). A tree fuses
     # 40-150 readings, over which the random parts average out and the systematic ones (the
     # beam footprint's widening, the outline, a short arc's radius bias) do not; values under 1
-    # count as 1
+    # count as 1. The "chi2" rule only: the paper's rule keeps its own weights
     reconcile_scans: float = 20.0
     scale_by_disagreement: bool = True  # inflate by the PDG scale factor sqrt(chi2 / dof) > 1
     # --- uncertainty model (documented in edge.measure.uncertainty) ---
