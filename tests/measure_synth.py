@@ -274,8 +274,8 @@ def run_synthetic_set(n: int, seed: int, defects: Defects = Defects()) -> list[S
 
 def summarise(results: list[SynthResult]) -> dict[str, dict[str, float]]:
     """Coverage (95 % DBH interval; position inside the 95 % ellipse, chi2(2) = 5.991) and DBH
-    errors (cm) of the reconciled estimate and of the plain circle fit, per group; mean per-stage
-    budget (cm / m)."""
+    errors (cm) of the reconciled estimate and of the uncorrected circle fit (the pipeline's robust
+    fit before the short-arc debias), per group; mean per-stage budget (cm / m)."""
     from edge.measure.types import StemObservation
 
     obs = [r for r in results if isinstance(r.observation, StemObservation)]
@@ -292,7 +292,7 @@ def summarise(results: list[SynthResult]) -> dict[str, dict[str, float]]:
         if not rs:
             continue
         est = np.array([r.observation.dbh_cm for r in rs])
-        circ = np.array([r.observation.features["circle_dbh_cm"] for r in rs])
+        circ = np.array([r.observation.features["circle_fit_dbh_cm"] for r in rs])
         true = np.array([r.truth.dbh_cm for r in rs])
         sig = np.array([r.observation.sigma_dbh_cm for r in rs])
         m2 = []

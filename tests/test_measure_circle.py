@@ -112,10 +112,12 @@ def test_geometric_fit_covariance_matches_its_errors_on_noisy_arcs(r, span_deg):
 
 @pytest.mark.parametrize("r, span_deg", [(0.15, 60), (0.10, 90)])
 def test_a_short_arc_overestimates_the_radius_by_about_its_variance_over_r(r, span_deg):
-    """The bias measure_stem's weights book as systematic (Candidate.var_bias): over 300 noisy
-    short arcs (1 cm noise) the mean radius error is positive beyond its standard error, so a
-    tree's many readings of one view do not average it away, and of the order of cov_rr / R
-    (measured 1.7-1.9 x; at 90 deg on 15 cm the bias is within two standard errors)."""
+    """The bias the circle candidates take off (MeasureConfig.short_arc_debias, tested in
+    tests/test_measure_candidates.py) and measure_stem's weights book as systematic
+    (Candidate.var_bias): over 300 noisy short arcs (1 cm noise) the mean radius error is
+    positive beyond its standard error, so a tree's many readings of one view do not average it
+    away, and of the order of cov_rr / R (measured 1.7-1.9 x the median cov_rr / R; at 90 deg on
+    15 cm the bias is within two standard errors)."""
     err, pred = [], []
     for seed in range(300):
         rng = np.random.default_rng(seed)

@@ -32,13 +32,23 @@ class Candidate:
     cov_lidar: np.ndarray  # m^2 (including the common edge part)
     cov_fit: np.ndarray  # m^2
     # cm^2, the square of the fit's second-order radius bias on a short arc, cov_rr / R (the
-    # delta method for R = chord^2 / (8 sagitta)): a positive offset every reading of the view
-    # shares, so measure_stem's weights count that much of the random variance as systematic
+    # delta method for R = chord^2 / (8 sagitta)). circle_candidate takes it off the value; what
+    # is left of it (its coefficient is known to within about a third) every reading of the view
+    # shares, so measure_stem's weights count this much of the random variance as systematic
     var_bias: float = 0.0
 
 
-def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candidate:
-    dbh = 200.0 * fit.radius
+def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float,
+                     debias: float = 0.0) -> Candidate:
+    """The candidate of a circle fit (the band's or the slices'). debias: the short-arc radius
+    bias taken off, r / (1 + debias cov_rr / r^2) (about r - debias cov_rr / r, and never below
+    zero; MeasureConfig.short_arc_debias), the centre moved with it along its regression on r
+    (cov_cr / cov_rr): a short arc's fitted circle is too large and too far behind the arc."""
+    r = fit.radius
+    v = float(fit.cov[2, 2])
+    dr = r - r / (1.0 + debias * v / max(r, 0.02) ** 2)
+    centre = fit.centre - fit.cov[:2, 2] / v * dr
+    dbh = 200.0 * (r - dr)
     var_lidar = 4e4 * fit.cov_nominal[2, 2]
     # the errors-in-variables bias of a geometric fit with noise along the rays, of order
     # sigma^2 / R in radius (second order, not removed by the fit), counted as uncertainty
@@ -49,7 +59,7 @@ def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float) -> Candida
     return Candidate(
         name,
         dbh,
-        fit.centre.copy(),
+        centre,
         var_lidar,
         var_fit,
         4e4 * fit.cov_common[2, 2],

@@ -70,6 +70,10 @@ class MeasureConfig:
     # beam footprint's widening, the outline, a short arc's radius bias) do not; values under 1
     # count as 1. The "chi2" rule only: the paper's rule keeps its own weights
     reconcile_scans: float = 20.0
+    # a circle fit's radius on a short arc runs high by about this x cov_rr / R (second order:
+    # R is 1 / curvature); the circle candidates take it off (edge.measure.candidates). 1.5:
+    # what leaves noisy synthetic arcs of 60-150 deg unbiased (1.0-2.0 by arc; 0: off)
+    short_arc_debias: float = 1.5
     scale_by_disagreement: bool = True  # inflate by the PDG scale factor sqrt(chi2 / dof) > 1
     # --- uncertainty model (documented in edge.measure.uncertainty) ---
     # prior rms relative amplitudes of the harmonics k = 2..5 of real stem sections (ovality,

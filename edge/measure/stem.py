@@ -15,10 +15,7 @@ import numpy as np
 
 from edge.measure import uncertainty as unc
 from edge.measure.arrays import group_medians, median
-from edge.measure.candidates import (
-    circle_candidate,
-    extreme_candidate,
-)
+from edge.measure.candidates import circle_candidate, extreme_candidate
 from edge.measure.circle import (
     CircleFit,
     circle_residuals,
@@ -170,7 +167,7 @@ def measure_stem(
     ):
         if reason is not None:
             return Rejection(reason, f"circle r={fit.radius:.3f} m, arc {arc:.0f} deg")
-    candidates = [circle_candidate("circle", fit, points.range_sigma_m)]
+    candidates = [circle_candidate("circle", fit, points.range_sigma_m, cfg.short_arc_debias)]
 
     # --- neighbouring slices: agreement gate and the "slices" candidate ------------------------
     sl_range = (height >= cfg.slice_low_m) & (height < cfg.slice_high_m)
@@ -204,7 +201,8 @@ def measure_stem(
                      init=start, offsets=off_all[outside], extra=ext_all[outside],
                      groups=grp_all[outside], max_fits=1)
             if 0.5 * cfg.min_dbh_cm < 200 * f.radius < 2 * cfg.max_dbh_cm:
-                candidates.append(circle_candidate("slices", f, points.range_sigma_m))
+                candidates.append(
+                    circle_candidate("slices", f, points.range_sigma_m, cfg.short_arc_debias))
         except MeasureError:
             pass
 
@@ -347,6 +345,7 @@ def measure_stem(
         "lean_east": float(fit.params[3]),
         "lean_north": float(fit.params[4]),
         "circle_dbh_cm": by_name["circle"],
+        "circle_fit_dbh_cm": 200 * fit.radius,  # the uncorrected fit: before the short-arc debias
         "extreme_dbh_cm": by_name.get("extreme", float("nan")),
         "slices_dbh_cm": by_name.get("slices", float("nan")),
         **{f"{c.name}_sigma_cm": float(np.sqrt(c_noise[i, i] + c_shape[i, i]))

@@ -6,8 +6,8 @@ offline (edge.measure.correction.apply_correction, what measure_stem does with t
 on), are fused again by a fresh TreeMap in the pipeline's batches (one per measurement window).
 Trees are matched to truth.csv as `edge evaluate` does (lat/lon, 0.5 m gate) within --range of
 the path. Figures (cm): MAE, RMSE, R2, MRE (%), bias, and the 95 % DBH coverage. The row
-"circle_fit" fuses every observation's circle-candidate DBH instead (the pipeline's robust
-circle fit, same weights and sigmas).
+"circle_fit" fuses every observation's uncorrected circle fit instead (the pipeline's robust
+circle fit before the short-arc debias, features' circle_fit_dbh_cm; same weights and sigmas).
 
     python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
 
@@ -67,9 +67,10 @@ ARC_BINS_DEG = ((0.0, 120.0), (120.0, 150.0), (150.0, 360.0), (0.0, 360.0))
 def by_arc(runs, config, cache, corrector) -> list[dict]:
     """Per observation (dataset.rows_of: each matched to its true tree), by the arc the circle
     fit covers: MAE and bias (cm) of the paper's plain circle fit (features'
-    plain_circle_dbh_cm, from ``[measure] baseline_features``), the pipeline's circle fit, the
-    reconciled (uncorrected) DBH and the corrected one, and the MAE ratios of the last two to
-    the first two (the issue's one-sided test)."""
+    plain_circle_dbh_cm, from ``[measure] baseline_features``), the pipeline's uncorrected circle
+    fit (circle_fit_dbh_cm: before the short-arc debias), the reconciled (uncorrected) DBH and
+    the corrected one, and the MAE ratios of the last two to the first two (the issue's
+    one-sided test)."""
     from dataset import rows_of
 
     from edge.measure.correction import model_inputs
@@ -79,7 +80,7 @@ def by_arc(runs, config, cache, corrector) -> list[dict]:
         return []
     true = np.array([r["true_dbh_cm"] for r in rows])
     unc = np.array([r["uncorrected_dbh_cm"] for r in rows])
-    circ = np.array([r["circle_dbh_cm"] for r in rows])
+    circ = np.array([r["circle_fit_dbh_cm"] for r in rows])
     plain = np.array([r.get("plain_circle_dbh_cm", np.nan) for r in rows])
     arc = np.array([r["arc_deg"] for r in rows])
     x = np.stack([model_inputs(u, r) for u, r in zip(unc, rows, strict=True)])
@@ -136,7 +137,8 @@ def main(argv: list[str] | None = None) -> None:
         maps = {k: TreeMap(config.fusion) for k in pooled}
         for _, batch in groupby(obs, key=lambda o: o.t_ns):
             batch = list(batch)
-            maps["circle"].update([replace(o, dbh_cm=o.features["circle_dbh_cm"]) for o in batch])
+            maps["circle"].update(
+                [replace(o, dbh_cm=o.features["circle_fit_dbh_cm"]) for o in batch])
             maps["off"].update(batch)
             maps["on"].update([apply_correction(o, corrector) for o in batch])
         per_run[run.name] = {}

@@ -47,7 +47,7 @@ def load(data_dir: Path) -> dict[str, np.ndarray]:
                 b.append(f["sigma_dbh_cm"])
                 br.append(f.get("sigma_random_cm", f["sigma_dbh_cm"]))
                 dbh.append(d)
-                circ.append(f["circle_dbh_cm"])
+                circ.append(f["circle_fit_dbh_cm"])
                 true.append(f["true_dbh_cm"])
                 runs.append(row["run"])
                 trees.append(f"{row['run']}/{int(f['tree_id'])}")
