@@ -187,3 +187,44 @@ def test_the_outline_share_of_the_dbh_floor_averages_over_the_view_directions():
     for lo_m, hi_m in ((1, 5), (5, 9), (9, 12)):
         part = z[(split[:, 0] >= lo_m) & (split[:, 0] < hi_m)]
         assert 0.85 <= np.sqrt(np.mean(part**2)) <= 1.15, (lo_m, np.sqrt(np.mean(part**2)))
+
+
+def test_the_outline_scatter_is_what_the_view_directions_do_not_share():
+    """FloorSums.outline_scatter_cm2: nothing for readings from one direction, the whole outline
+    variance (1 + 0.25 cm^2) for readings spread evenly around the stem."""
+    from edge.fusion.floor import FloorSums
+    from edge.fusion.observation import filter_noise, systematic_covariance
+    from edge.fusion.synthetic import observation
+
+    scatter = {}
+    for name, views in (("one side", np.zeros(8)), ("around", np.arange(8) * np.pi / 4)):
+        sums = FloorSums()
+        for v in views:
+            o = observation(T0_NS, 0.0, 0.0, 30.0, sigma_dbh_systematic_cm=1.2,
+                            view_azimuth_rad=float(v), sigma_dbh_outline_cm=(1.0, 0.5))
+            sums.add(o, filter_noise(o), systematic_covariance(o))
+        scatter[name] = sums.outline_scatter_cm2()
+    assert scatter["one side"] < 1e-12
+    assert abs(scatter["around"] - 1.25) < 1e-9
+
+
+def test_readings_that_disagree_beyond_their_sigmas_widen_the_dbh_floor(drive):
+    """An error the observations do not declare, 1.5 cm common to a tree's readings and 1.5 cm
+    more from reading to reading (foliage read as bark, say): the readings' scatter widens the
+    tree's DBH floor (``scatter_floor``) to cover 0.91 of the trees, where the declared floor
+    alone covers 0.49. The scatter is a lower bound: a common part larger than it stays
+    uncovered (2 cm over 1.5 cm of scatter: 0.82)."""
+    trees, batches = drive
+    rng = np.random.default_rng(3)
+    common = rng.normal(0.0, 1.5, len(trees))
+    hidden = [[dataclasses.replace(o, dbh_cm=o.dbh_cm + common[i] + rng.normal(0.0, 1.5))
+               for i, o in enumerate(batch)] for batch in batches]
+    covered = {}
+    for floor in (True, False):
+        treemap = TreeMap(FusionConfig(scatter_floor=floor))
+        for batch in hidden:
+            treemap.update(batch)
+        _, covered[floor], n = _coverage(treemap, trees)
+        assert n == len(trees)
+    assert 0.88 <= covered[True] <= 0.99, covered
+    assert covered[False] < 0.6, covered

@@ -102,3 +102,17 @@ def test_a_parked_map_stays_bounded_and_reports_what_the_whole_sequence_gives(mo
         assert a.sigma_dbh_cm == b.sigma_dbh_cm
         assert math.sqrt(np.trace(a.cov_en)) == pytest.approx(math.sqrt(np.trace(b.cov_en)),
                                                               rel=0.05)
+
+
+def test_heterogeneity_is_the_spread_beyond_the_random_sigmas():
+    """DerSimonian-Laird tau^2 over 150 readings (sigmas 1-3 cm): under 0.3 cm^2 when the
+    readings scatter by their sigmas alone, about 4 cm^2 (measured 4.2) with 2 cm of extra
+    spread; 0 below three entries."""
+    rng = np.random.default_rng(5)
+    t = np.arange(150) * 100_000_000
+    sig = rng.uniform(1.0, 3.0, 150)
+    honest = History(t, 30.0 + rng.normal(0.0, sig), sig)
+    extra = History(t, 30.0 + rng.normal(0.0, sig) + rng.normal(0.0, 2.0, 150), sig)
+    assert honest.heterogeneity_cm2() < 0.3
+    assert 3.0 < extra.heterogeneity_cm2() < 5.5
+    assert History(t[:2], np.array([20.0, 40.0]), np.ones(2)).heterogeneity_cm2() == 0.0

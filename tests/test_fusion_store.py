@@ -198,11 +198,14 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
     # stores of schema 1 (no drift column), 2 (no heading sums), 3 (no counts of the DBH
-    # sequence) and 4 (no outline sums) open, upgraded; their tracks load without what they
-    # lacked, one observation to each entry of the sequence, the whole DBH floor common
-    for version, dropped in (("1", ("drift", "heading", "dbh_counts", "dbh_outline")),
-                             ("2", ("heading", "dbh_counts", "dbh_outline")),
-                             ("3", ("dbh_counts", "dbh_outline")), ("4", ("dbh_outline",))):
+    # sequence), 4 (no outline sums) and 5 (no outline variances) open, upgraded; their tracks
+    # load without what they lacked, one observation to each entry of the sequence, the whole
+    # DBH floor common
+    outline = ("dbh_outline", "dbh_outline_var")
+    for version, dropped in (("1", ("drift", "heading", "dbh_counts", *outline)),
+                             ("2", ("heading", "dbh_counts", *outline)),
+                             ("3", ("dbh_counts", *outline)), ("4", outline),
+                             ("5", ("dbh_outline_var",))):
         old = tmp_path / f"v{version}.sqlite"
         with TreeStore(old) as store:
             store.save_all(first)
@@ -217,15 +220,18 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
             assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
                        for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
-            assert all(not t.floor_sums.outline_dbh.any() for t in upgraded.tracks())
+            assert all(not t.floor_sums.outline_var_dbh.any() for t in upgraded.tracks())
+            if "dbh_outline" in dropped:
+                assert all(not t.floor_sums.outline_dbh.any() for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
-                               ).fetchone() == ("5",)
+                               ).fetchone() == ("6",)
 
 
 def test_outline_sums_round_trip_bit_for_bit(tmp_path):
-    """The outline harmonics' sums (complex) come back exactly, and so does the floor."""
+    """The outline harmonics' sums (complex) and variances come back exactly, and so does the
+    floor."""
     rng = np.random.default_rng(3)
     treemap = TreeMap()
     for k in range(12):
@@ -239,6 +245,7 @@ def test_outline_sums_round_trip_bit_for_bit(tmp_path):
     with TreeStore(db) as store:
         loaded = store.load()
     (a,), (b,) = list(loaded.tracks()), list(treemap.tracks())
-    assert b.floor_sums.outline_dbh.any()
+    assert b.floor_sums.outline_dbh.any() and b.floor_sums.outline_var_dbh.any()
     assert np.array_equal(a.floor_sums.outline_dbh, b.floor_sums.outline_dbh)
+    assert np.array_equal(a.floor_sums.outline_var_dbh, b.floor_sums.outline_var_dbh)
     assert np.array_equal(a.floor(), b.floor())

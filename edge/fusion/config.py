@@ -56,6 +56,11 @@ class FusionConfig:
     heading_correction: take the heading bias the trees' readings show off the reported trees
         where it is beyond what the rig's heading sigma covers (edge.fusion.heading_check;
         report.json ``heading_check`` gives it either way).
+    scatter_floor: a tree's DBH systematic variance is at least its readings' spread beyond
+        their random sigmas (edge.fusion.history.History.heterogeneity_cm2): readings that
+        disagree from view to view more than the model says show an error it does not hold
+        (foliage of tall undergrowth read as bark, an occluder, an outline the prior
+        understates), and such an error need not average out over the pass.
     """
 
     gate_probability: float = 0.9999
@@ -71,6 +76,7 @@ class FusionConfig:
     correlated_gate: bool = True
     shadow_overlap: bool = True
     heading_correction: bool = True
+    scatter_floor: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

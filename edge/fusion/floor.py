@@ -44,7 +44,8 @@ def dbh_systematic_parts(obs: StemObservation) -> tuple[float, np.ndarray]:
 class FloorSums:
     """Sums of the observations' weights and weighted systematic square roots (module doc):
     ``w_pos`` and ``sum_pos`` (2, 2) for the position, ``w_dbh`` and ``sum_dbh`` for the DBH's
-    common part, ``outline_dbh`` (4,) complex for its outline harmonics."""
+    common part, ``outline_dbh`` (4,) complex for its outline harmonics and ``outline_var_dbh``
+    (4,) their weighted variances (what :meth:`outline_scatter_cm2` needs)."""
 
     w_pos: float = 0.0
     sum_pos: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
@@ -52,6 +53,7 @@ class FloorSums:
     sum_dbh: float = 0.0
     outline_dbh: np.ndarray = field(
         default_factory=lambda: np.zeros(len(SHAPE_HARMONICS), complex))
+    outline_var_dbh: np.ndarray = field(default_factory=lambda: np.zeros(len(SHAPE_HARMONICS)))
 
     def add(self, obs: StemObservation, noise: np.ndarray, systematic: np.ndarray) -> None:
         """Fold in one observation: its (3, 3) filter noise (the weights) and its (3, 3)
@@ -64,6 +66,7 @@ class FloorSums:
         self.w_dbh += w_dbh
         self.sum_dbh += w_dbh * common
         self.outline_dbh = self.outline_dbh + w_dbh * outline
+        self.outline_var_dbh = self.outline_var_dbh + w_dbh * np.abs(outline) ** 2
 
     def merge(self, other: FloorSums) -> None:
         """Pool another track's sums (the same tree)."""
@@ -72,6 +75,7 @@ class FloorSums:
         self.w_dbh += other.w_dbh
         self.sum_dbh += other.sum_dbh
         self.outline_dbh = self.outline_dbh + other.outline_dbh
+        self.outline_var_dbh = self.outline_var_dbh + other.outline_var_dbh
 
     def covariance(self) -> np.ndarray:
         """(3, 3) floor with the GNSS bias taken as constant: M M^T, the outline's DBH share
@@ -82,3 +86,13 @@ class FloorSums:
         outline = self.outline_dbh
         s[2, 2] = (self.sum_dbh**2 + float(np.vdot(outline, outline).real)) / self.w_dbh**2
         return s
+
+    def outline_scatter_cm2(self) -> float:
+        """The DBH variance (cm^2) by which the outline makes the readings scatter about their
+        weighted mean, expected over the tree's unknown phases: sum over the harmonics of the
+        weighted mean of sigma_k^2 less the floor's |mean phasor|^2 (what readings from one
+        direction share does not scatter); 0 before any reading."""
+        if self.w_dbh <= 0:
+            return 0.0
+        shared = np.abs(self.outline_dbh / self.w_dbh) ** 2
+        return float(np.clip(self.outline_var_dbh / self.w_dbh - shared, 0.0, None).sum())

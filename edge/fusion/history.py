@@ -99,6 +99,20 @@ class History:
         self._n = n + 1
         self._compact()
 
+    def heterogeneity_cm2(self, expected_cm2: float = 0.0) -> float:
+        """The DBH readings' spread beyond what they declare, cm^2: the DerSimonian-Laird
+        estimate tau^2 of an extra per-entry variance, (Q - (n - 1) - W e) / (W - sum w^2 / W)
+        with w = 1 / sigma^2 (the random sigmas), W = sum w, Q the weighted squared deviations
+        from the weighted mean and e = ``expected_cm2`` a variance the readings are expected to
+        scatter by besides (the outline seen from changing directions); 0 for fewer than 3
+        entries or no excess."""
+        if self._n < 3:
+            return 0.0
+        v, w = self._f[: self._n, 0], self._f[: self._n, 1] ** -2.0
+        big_w = float(w.sum())
+        q = float(w @ (v - (w @ v) / big_w) ** 2) - big_w * expected_cm2
+        return max(0.0, (q - (self._n - 1)) / (big_w - float(w @ w) / big_w))
+
     def merged(self, other: History) -> History:
         """The history of both trees' observations."""
         return History(np.concatenate([self.t_ns, other.t_ns]),

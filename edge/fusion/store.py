@@ -35,14 +35,16 @@ from edge.fusion.treemap import TreeMap
 
 #: what each schema added to the one before (schema k + 1 ran the first k): a store of an
 #: older schema is upgraded in place by the rest (1: no drift moments, 2: no heading sums, 3: no
-#: observation counts of the DBH sequence, 4: no outline sums; missing moments and sums load as
-#: None, missing counts as one observation per entry, missing outline sums as zeros: the whole
-#: systematic DBH sigma common, as those schemas fused it)
+#: observation counts of the DBH sequence, 4: no outline sums, 5: no outline variances; missing
+#: moments and sums load as None, missing counts as one observation per entry, missing outline
+#: sums as zeros: the whole systematic DBH sigma common, as those schemas fused it; missing
+#: outline variances as zeros: no outline scatter expected in the scatter floor)
 _MIGRATIONS = (
     "ALTER TABLE tracks ADD COLUMN drift BLOB",
     "ALTER TABLE tracks ADD COLUMN heading BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_outline BLOB",
+    "ALTER TABLE tracks ADD COLUMN dbh_outline_var BLOB",
 )
 SCHEMA_VERSION = str(len(_MIGRATIONS) + 1)
 _UPGRADES = {str(k + 1): _MIGRATIONS[k:] for k in range(len(_MIGRATIONS))}
@@ -69,7 +71,8 @@ CREATE TABLE IF NOT EXISTS tracks (
     drift BLOB,
     heading BLOB,
     dbh_counts BLOB,
-    dbh_outline BLOB
+    dbh_outline BLOB,
+    dbh_outline_var BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
@@ -77,9 +80,9 @@ CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
     "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts, "
-    "dbh_outline"
+    "dbh_outline, dbh_outline_var"
 )
-_N_COLUMNS = 20
+_N_COLUMNS = 21
 
 
 class StoreError(InputError):
@@ -113,6 +116,7 @@ def _row(track: Track) -> tuple:
         None if track.heading is None else _f64(track.heading.to_array()),
         _f64(h.counts),
         _f64(track.floor_sums.outline_dbh.view(np.float64)),  # (real, imag) pairs
+        _f64(track.floor_sums.outline_var_dbh),
     )
 
 
@@ -165,11 +169,14 @@ def _track(row: tuple) -> Track:
         heading,
         counts,
         outline,
+        outline_var,
     ) = row
     floor_sums = FloorSums(float(w_pos), np.frombuffer(s_pos, dtype="<f8").reshape(2, 2).copy(),
                            float(w_dbh), float(s_dbh))
     if outline is not None:  # (real, imag) pairs
         floor_sums.outline_dbh = np.frombuffer(outline, dtype="<f8").view(np.complex128).copy()
+    if outline_var is not None:
+        floor_sums.outline_var_dbh = np.frombuffer(outline_var, dtype="<f8").copy()
     return Track(
         int(tid),
         np.frombuffer(x, dtype="<f8"),

@@ -210,6 +210,15 @@ class Track:
             s[:2, :2] = psd_clip(s[:2, :2] - (1.0 - k) * self.drift.mean_c)
         return s
 
+    def dbh_floor_var(self, config: FusionConfig, floor: np.ndarray) -> float:
+        """The reported DBH systematic variance (cm^2): ``floor[2, 2]`` (:meth:`floor`), with
+        ``config.scatter_floor`` at least the readings' heterogeneity beyond what their outline
+        makes them scatter by (History.heterogeneity_cm2, FloorSums.outline_scatter_cm2)."""
+        var = float(floor[2, 2])
+        if not config.scatter_floor:
+            return var
+        return max(var, self.history.heterogeneity_cm2(self.floor_sums.outline_scatter_cm2()))
+
     def process_noise(self, t_ns: int, config: FusionConfig) -> np.ndarray:
         """(3, 3) process noise of the static model from the last observation to t_ns."""
         dt_s = max(0, t_ns - self.last_seen_ns) / _NS
@@ -313,6 +322,7 @@ class Track:
 
         With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
+        The DBH floor is :meth:`dbh_floor_var`.
         """
         x = self.x
         p = self._p
@@ -339,7 +349,7 @@ class Track:
             north_m=north,
             cov_en=cov,
             dbh_cm=dbh,
-            sigma_dbh_cm=float(np.sqrt(dbh_var_random + s[2, 2])),
+            sigma_dbh_cm=float(np.sqrt(dbh_var_random + self.dbh_floor_var(config, s))),
             n_obs=self.n_obs,
             based_on="+".join(self.based_on),
             first_seen_ns=self.first_seen_ns,

@@ -2,8 +2,8 @@
 tree's position and DBH variance (what the wire's sys_pos / sys_dbh carry).
 
 Only the tree map's public state is read (``reported()``, ``gnss_bias_tau_s()``,
-``heading_correction()``, ``Track.floor``, ``Track.estimate``), so a unit publishes exactly the
-trees and sigmas of its own inventory.
+``heading_correction()``, ``Track.floor``, ``Track.dbh_floor_var``, ``Track.estimate``), so a
+unit publishes exactly the trees and sigmas of its own inventory.
 """
 
 from __future__ import annotations
@@ -39,5 +39,6 @@ def own_evidence(tree_map: TreeMap) -> Evidence:
         total_dbh = est.sigma_dbh_cm**2
         trees.append(est)
         sys_pos.append(float(np.trace(s[:2, :2])) / total_pos if total_pos > 0 else 0.0)
-        sys_dbh.append(float(s[2, 2]) / total_dbh if total_dbh > 0 else 0.0)
+        sys_dbh.append(track.dbh_floor_var(tree_map.config, s) / total_dbh if total_dbh > 0
+                       else 0.0)
     return Evidence(trees, sys_pos, sys_dbh)
