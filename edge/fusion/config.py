@@ -57,10 +57,11 @@ class FusionConfig:
         where it is beyond what the rig's heading sigma covers (edge.fusion.heading_check;
         report.json ``heading_check`` gives it either way).
     scatter_floor: a tree's DBH systematic variance is at least its readings' spread beyond
-        their random sigmas (edge.fusion.history.History.heterogeneity_cm2): readings that
-        disagree from view to view more than the model says show an error it does not hold
-        (foliage of tall undergrowth read as bark, an occluder, an outline the prior
-        understates), and such an error need not average out over the pass.
+        their random sigmas and the outline's view-to-view scatter
+        (edge.fusion.track.Track.dbh_floor_var): readings that disagree from view to view more
+        than the model says show an error it does not hold (foliage of tall undergrowth read as
+        bark, an occluder, an outline the prior understates), and such an error need not
+        average out over the pass. It changes sigmas only.
     """
 
     gate_probability: float = 0.9999
