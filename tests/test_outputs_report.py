@@ -26,6 +26,8 @@ def test_report_counts_budget_and_filters(tmp_path):
         )
         builder.add_observations([obs])
         treemap.update([obs])
+    for k, d in enumerate([30.0, 34.0, 26.0, 33.0, 27.0]):  # readings 1 cm sigma apart by 3
+        treemap.update([observation(T0_NS + k * 10**8, 5.0, 2.0, d)])
     treemap.update([observation(T0_NS + 10**9, 9.0, 9.0, 20.0)])  # one tentative
     builder.add_rejections(
         [
@@ -39,7 +41,7 @@ def test_report_counts_budget_and_filters(tmp_path):
     report = builder.build(treemap, truth_dbh_cm={1: 30.0}, extra={"unit": "u1"})
     counts = report["counts"]
     assert counts["observations"] == 4 and counts["observations_by_source"] == {"lidar": 4}
-    assert counts["trees_confirmed"] == 1 and counts["tracks_tentative"] == 1
+    assert counts["trees_confirmed"] == 2 and counts["tracks_tentative"] == 1
     assert counts["rejections"] == 3
     assert report["rejections"] == {"arc_coverage": 2, "too_few_points": 1}
     budget = report["uncertainty_budget"]
@@ -50,6 +52,7 @@ def test_report_counts_budget_and_filters(tmp_path):
     assert budget["observation_dbh_sigma_cm_rms"]["lidar"] == pytest.approx(0.3)
     assert budget["observation_dbh_systematic_cm_rms"] == pytest.approx(0.5)
     assert budget["tree_dbh_sigma_cm_rms"] > 0.5  # the systematic floor stays
+    assert budget["trees_dbh_floor_from_scatter"] == 1  # the second tree's, not the first's
     assert report["timings_s"]["fusion"] == {"total": 0.75, "calls": 2}
     figures = report["temporal_filters"]["figures"]
     assert figures["median"]["mae_cm"] == pytest.approx(abs(np.median(dbh) - 30.0))

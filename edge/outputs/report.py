@@ -9,7 +9,9 @@ and :meth:`ReportBuilder.build` turns it, with the tree map, into one JSON-ready
 - ``rejections``: count per gate name (sorted);
 - ``uncertainty_budget``: per stage, the RMS over observations of that stage's DBH sigma (cm) and
   position sigma (m) (the observations' ``budget`` / ``position_budget``), and the RMS reported
-  tree sigmas (cm, m), with their random and systematic parts;
+  tree sigmas (cm, m), with their random and systematic parts; ``trees_dbh_floor_from_scatter``:
+  the reported trees whose DBH floor is their readings' scatter (``[fusion] scatter_floor``:
+  readings that disagree beyond their sigmas, e.g. stems in tall undergrowth);
 - ``timings_s``: total seconds per named stage and calls;
 - ``temporal_filters``: :func:`edge.fusion.temporal.compare_filters` over the confirmed trees
   (with truth where a truth DBH per tree id is given).
@@ -90,6 +92,10 @@ class ReportBuilder:
             series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, float(t.x[2]),
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
+        tau = treemap.gnss_bias_tau_s()
+        floors = [t.floor(tau) for t in treemap.reported()]
+        from_scatter = sum(t.dbh_floor_var(treemap.config, f) > f[2, 2]
+                           for t, f in zip(treemap.reported(), floors, strict=True))
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         report: dict[str, Any] = {
             "counts": {
@@ -115,6 +121,7 @@ class ReportBuilder:
                 "observation_position_systematic_m_rms": self._rms(self._pos_sys_sq),
                 "tree_dbh_sigma_cm_rms": _rms_array(tree_dbh),
                 "tree_position_sigma_m_rms": _rms_array(tree_pos),
+                "trees_dbh_floor_from_scatter": int(from_scatter),
             },
             "timings_s": {
                 k: {"total": self._seconds[k], "calls": self._calls[k]}
