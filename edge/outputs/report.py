@@ -93,9 +93,10 @@ class ReportBuilder:
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
         tau = treemap.gnss_bias_tau_s()
-        floors = [t.floor(tau) for t in treemap.reported()]
-        from_scatter = sum(t.dbh_floor_var(treemap.config, f) > f[2, 2]
-                           for t, f in zip(treemap.reported(), floors, strict=True))
+        from_scatter = 0
+        for t in treemap.reported():
+            floor = t.floor(tau)
+            from_scatter += t.dbh_floor_var(treemap.config, floor) > floor[2, 2]
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         report: dict[str, Any] = {
             "counts": {
