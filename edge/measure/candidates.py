@@ -45,15 +45,16 @@ def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float,
     zero; MeasureConfig.short_arc_debias), the centre moved with it along its regression on r
     (cov_cr / cov_rr): a short arc's fitted circle is too large and too far behind the arc."""
     r = fit.radius
+    r_safe = max(r, 0.02)  # m: the second-order terms below stay finite on a tiny circle
     v = float(fit.cov[2, 2])
-    dr = r - r / (1.0 + debias * v / max(r, 0.02) ** 2)
+    dr = r - r / (1.0 + debias * v / r_safe**2)
     centre = fit.centre - fit.cov[:2, 2] / v * dr
     dbh = 200.0 * (r - dr)
     var_lidar = 4e4 * fit.cov_nominal[2, 2]
     # the errors-in-variables bias of a geometric fit with noise along the rays, of order
     # sigma^2 / R in radius (second order, not removed by the fit), counted as uncertainty
-    eiv = range_sigma_m**2 / max(fit.radius, 0.02)
-    var_fit = max(0.0, 4e4 * fit.cov[2, 2] - var_lidar) + 4e4 * eiv**2
+    eiv = range_sigma_m**2 / r_safe
+    var_fit = max(0.0, 4e4 * v - var_lidar) + 4e4 * eiv**2
     excess = unc.excess_residual_m(fit.residual_rms_m, fit.nominal_rms_m, fit.weights.sum() - 3)
     cov_lidar = fit.cov_nominal[:2, :2]
     return Candidate(
@@ -67,7 +68,7 @@ def circle_candidate(name: str, fit: CircleFit, range_sigma_m: float,
         excess / max(fit.radius, 1e-3),
         cov_lidar + fit.cov_common[:2, :2],
         unc.psd(fit.cov[:2, :2] - cov_lidar),
-        4e4 * (fit.cov[2, 2] / max(fit.radius, 0.02)) ** 2,
+        4e4 * (v / r_safe) ** 2,
     )
 
 
