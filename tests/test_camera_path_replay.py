@@ -245,7 +245,8 @@ def test_with_detection_in_the_workers_only_this_process_never_opens_the_detecto
         request, monkeypatch, drive, split, in_flight) -> None:
     """``detect_here`` False (the daemon): a split window's frame is detected by the worker
     before its parts run, most of them sent ahead while the window is being assembled (windows
-    of five sweeps, and single sweeps under RTK float), and a window with a frame is never
+    of five sweeps, and under RTK float single sweeps until the track fit can merge them), and a
+    window with a frame is never
     taken back from the worker (in_flight 0: none is sent until this process must wait, then
     the worker gets it), so this process opens no onnxruntime session; the map and every count
     are the same as in-process, where the one detector is this process's."""
@@ -257,8 +258,10 @@ def test_with_detection_in_the_workers_only_this_process_never_opens_the_detecto
     assert pooled.settings.camera is not None and pooled.settings.camera.detector is None
     queue = pooled.window_queue
     assert (queue.windows_split > 10) == split
-    if drive == "float_sim":  # every sweep its own window
-        assert inline.windows >= 0.9 * inline.lidar.counters["scans"]
+    if drive == "float_sim":  # single sweeps until the track fit has 8 fixes, then five
+        lidar = inline.lidar.counters
+        assert lidar["windows_track_fit"] > 0
+        assert 0.2 * lidar["scans"] <= inline.windows <= 0.5 * lidar["scans"]
     if split:  # the frames sent ahead are those their windows take, all but a few
         assert queue.early_detections - 3 <= queue.early_used <= queue.early_detections
         assert queue.early_used >= 0.8 * inline.counters["windows_camera"]

@@ -69,6 +69,21 @@ def test_a_tree_whose_scatter_is_only_noise_reads_an_infinite_tau():
     assert map_tau_s([(quiet, t_ns, None)]) == math.inf
 
 
+def test_a_scatter_beyond_all_the_bias_could_give_reads_an_infinite_tau():
+    """Observations spread 0.25 m about the tree where the receiver says 0.1 m: no drift speed
+    explains that, the sigma is too small. The tree must not read the shortest tau (K near 1/n:
+    the bias averaged away), but the conservative infinite one (K = 1)."""
+    rng = np.random.default_rng(6)
+    t_ns = T0_NS + np.arange(60, dtype=np.int64) * 500_000_000
+    wild = _moments(rng.normal(0, 0.25, (60, 2)))
+    assert wild.scatter > 0.1**2 + 0.01**2 and wild.informative()
+    assert wild.tau_s(t_ns) == math.inf
+    # within what the bias can give, the same spread over a 30 s drift still reads a finite tau
+    drifting = _moments(np.cumsum(rng.normal(0, 0.02, (60, 2)), axis=0))
+    assert drifting.scatter < 0.1**2
+    assert math.isfinite(drifting.tau_s(t_ns))
+
+
 def test_fully_correlated_floor_is_the_squared_mean_sigma():
     """Systematic errors sigma_i xi with one xi: the mean carries (mean sigma)^2, less than the
     mean variance when the sigmas differ."""

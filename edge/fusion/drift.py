@@ -195,8 +195,10 @@ class DriftMoments:
 
     def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None) -> float:
         """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
-        1/n) matches the observed one (inf when the scatter is within the random noise; the
-        smallest grid tau when it exceeds all the GNSS bias could give). ``t_ns``: the
+        1/n) matches the observed one. inf when the scatter is within the random noise, and
+        also when it exceeds all the GNSS bias could give: then the receiver's sigma or the
+        other terms are too small, not the drift fast, and reading it as the shortest tau
+        would average away the very bias the scatter shows is larger. ``t_ns``: the
         observation times, or the times of entries of ``counts`` observations each
         (edge.fusion.history)."""
         c = float(np.trace(self.mean_c)) / 2.0
@@ -214,7 +216,7 @@ class DriftMoments:
 
         i = last_above(_COARSE)
         if i is None:
-            return float(TAU_GRID_S[0])
+            return math.inf
         if i < TAU_GRID_S.size - 1:
             nxt = int(_COARSE[np.searchsorted(_COARSE, i, side="right")])
             fine = last_above(np.arange(i + 1, nxt))

@@ -24,6 +24,7 @@ from drivers.velodyne import ScanAssembler, VelodyneDecoder
 from edge.perception.ground import GroundMap
 from edge.pose import PoseTrack
 from edge.pose.deskew import deskew
+from edge.pose.local_fit import TrackFit, fit_track
 from edge.rig import LidarRig
 
 log = logging.getLogger(__name__)
@@ -34,16 +35,23 @@ class LidarConfig:
     """``min_range_m`` keeps the vehicle's own body out; ``pose_wait_s`` is how long a scan may
     wait for the pose to cover it before it is dropped (counted as ``no_pose``).
 
-    ``window_scans`` sweeps are merged into one window only while the GNSS horizontal sigma is at
-    most ``merge_max_pose_sigma_m``: an RTK-fixed pose moves by millimetres between sweeps, but
-    an RTK-float or single fix drifts by centimetres within half a second, which would blur a
-    stem merged from several sweeps; such sweeps are measured one by one."""
+    ``window_scans`` sweeps are merged into one window as they are while the GNSS horizontal
+    sigma is at most ``merge_max_pose_sigma_m``: an RTK-fixed pose moves by millimetres between
+    sweeps. An RTK-float or single fix jitters by centimetres within half a second, which would
+    blur a stem merged from several sweeps. Such sweeps are merged after their relative offsets
+    are taken from a quadratic fit of the last ``track_fit_span_s`` of antenna fixes
+    (edge.pose.local_fit) instead of the raw fixes, where that fit places them relative to each
+    other to within ``merge_max_relative_sigma_m`` (its own 1-sigma under the fixes' scatter
+    about it); where it does not (a single fix's decimetre jitter, a track too short), they are
+    measured one by one. ``track_fit_span_s`` 0 turns the fit off."""
 
     cut_angle_deg: float = 0.0
     min_range_m: float = 0.8
     max_range_m: float = 40.0
     window_scans: int = 5
     merge_max_pose_sigma_m: float = 0.03
+    track_fit_span_s: float = 2.0
+    merge_max_relative_sigma_m: float = 0.01
     pose_wait_s: float = 2.0
 
 
@@ -57,18 +65,28 @@ class Scan:
     t_first_ns: int
     t_last_ns: int
     pose_sigma_m: float  # GNSS horizontal 1-sigma at the scan (m)
+    antenna_en: np.ndarray  # (2,) the GNSS antenna's east/north the deskew used at mid scan (m)
+    mergeable: bool  # whether it may join a window of several scans (LidarConfig)
+    jitter_m: float  # the fixes' 1-sigma scatter about the track fit ending here (m; 0: none)
+
+    @property
+    def t_mid_ns(self) -> int:
+        return (self.t_first_ns + self.t_last_ns) // 2
 
 
 @dataclass(frozen=True)
 class Window:
     """Consecutive scans merged: what the stem finder and measurement see. ``sweep`` (N,) is
-    the index of the scan within the window each point came from."""
+    the index of the scan within the window each point came from. ``pose_jitter_m``: the part
+    of the GNSS error (1-sigma per axis, m) that changes from one fix to the next, as the track
+    fit measured it (the largest of the scans'; 0 where no scan needed the fit)."""
 
     xyz: np.ndarray
     sensor_xyz: np.ndarray
     sweep: np.ndarray
     t_first_ns: int
     t_last_ns: int
+    pose_jitter_m: float = 0.0
 
     @property
     def t_mid_ns(self) -> int:
@@ -116,7 +134,7 @@ class LidarIntake:
         if self._scans or self._last_scan is None:
             return None
         last = self._last_scan
-        if last.pose_sigma_m <= self.config.merge_max_pose_sigma_m:
+        if last.mergeable:
             return None
         t0 = self._waiting[0][0].sensor_ns if self._waiting else self.assembler.first_packet_ns
         if t0 is None:
@@ -147,7 +165,7 @@ class LidarIntake:
             if scan is None:
                 continue
             self._last_scan = scan
-            if scan.pose_sigma_m > self.config.merge_max_pose_sigma_m:
+            if not scan.mergeable:
                 if self._scans:
                     out.append(self._window())
                 self._scans.append(scan)
@@ -186,16 +204,64 @@ class LidarIntake:
         mid = (t_first + t_last) // 2
         if at_mid is None or mid != mid_all:
             at_mid = self.track.at(np.array([mid]))
-        cov = at_mid.cov_en[0]
-        return Scan(xyz, origin, t_first, t_last, float(np.sqrt(np.trace(cov) / 2)))
+        sigma = float(np.sqrt(np.trace(at_mid.cov_en[0]) / 2))
+        antenna = self.track.antenna_of(at_mid)[0, :2]
+        return Scan(xyz, origin, t_first, t_last, sigma, antenna,
+                    *self._merge_check(sigma, mid, t_last))
+
+    def _merge_check(self, pose_sigma_m: float, t_mid_ns: int,
+                     t_last_ns: int) -> tuple[bool, float]:
+        """(whether a scan may be merged, the fixes' jitter there in m). It may where its fix is
+        good enough as it is (LidarConfig), or where the track fit ending at it places the
+        window it may close (``window_scans`` scans back from it, one scan period apart) well
+        enough relative to each other. The jitter is that fit's scatter (0 without a fit)."""
+        cfg = self.config
+        if pose_sigma_m <= cfg.merge_max_pose_sigma_m:
+            return True, 0.0
+        fit = self._track_fit(t_last_ns)
+        if fit is None:
+            return False, 0.0
+        period = 2 * (t_last_ns - t_mid_ns)
+        mids = t_mid_ns - period * np.arange(cfg.window_scans, dtype=np.int64)
+        return fit.relative_sigma_m(mids) <= cfg.merge_max_relative_sigma_m, fit.sigma_m
+
+    def _track_fit(self, t_end_ns: int) -> TrackFit | None:
+        if self.config.track_fit_span_s <= 0:
+            return None
+        t, enu, _, _ = self.track.fixes()
+        return fit_track(t, enu, t_end_ns, self.config.track_fit_span_s)
+
+    def _relative_offsets(self, scans: list[Scan]) -> np.ndarray | None:
+        """(k, 2) east/north (m) to add to each scan so that they sit relative to each other
+        as the track fit ending at the last one places them (the point-weighted mean offset is
+        zero: the window's absolute position stays the fixes'); None where no scan needs it."""
+        if len(scans) < 2 or all(
+                s.pose_sigma_m <= self.config.merge_max_pose_sigma_m for s in scans):
+            return None
+        fit = self._track_fit(scans[-1].t_last_ns)
+        if fit is None:  # only if the fixes were trimmed since: merge as they are
+            return None
+        mids = np.array([s.t_mid_ns for s in scans], np.int64)
+        offsets = fit.at(mids) - np.stack([s.antenna_en for s in scans])
+        weights = np.array([len(s.xyz) for s in scans], float)
+        self.counters["windows_track_fit"] += 1
+        return offsets - (weights @ offsets) / weights.sum()
 
     def _window(self) -> Window:
         scans, self._scans = self._scans, []
         self.counters["windows"] += 1
+        offsets = self._relative_offsets(scans)
+        xyz = np.concatenate([s.xyz for s in scans])
+        sensor_xyz = np.concatenate([s.sensor_xyz for s in scans])
+        if offsets is not None:
+            shift = np.repeat(offsets, [len(s.xyz) for s in scans], axis=0)
+            xyz[:, :2] += shift
+            sensor_xyz[:, :2] += shift
         return Window(
-            np.concatenate([s.xyz for s in scans]),
-            np.concatenate([s.sensor_xyz for s in scans]),
+            xyz,
+            sensor_xyz,
             np.concatenate([np.full(len(s.xyz), k, np.int32) for k, s in enumerate(scans)]),
             scans[0].t_first_ns,
             scans[-1].t_last_ns,
+            max(s.jitter_m for s in scans),
         )

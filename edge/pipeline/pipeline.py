@@ -264,7 +264,8 @@ class Pipeline:
         keep, gz = self.ground.heights_in_span(window.xyz, *self.settings.height_span_m())
         pose = self.track.at(np.array([window.t_mid_ns]))
         job = WindowJob(window.t_mid_ns, window.xyz[keep], window.sensor_xyz[keep],
-                        window.sweep[keep], gz, pose.cov_en[0], float(pose.heading_sigma_rad[0]))
+                        window.sweep[keep], gz, pose.cov_en[0], float(pose.heading_sigma_rad[0]),
+                        pose_jitter_m=window.pose_jitter_m)
         frame = self.camera.frame_for(window.t_mid_ns) if self.camera is not None else None
         if frame is not None:
             view = self._camera_view(frame.sensor_ns, frame.calibration)

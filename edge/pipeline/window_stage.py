@@ -22,6 +22,7 @@ import numpy as np
 from edge.measure.config import MeasureConfig
 from edge.measure.stem import measure_stem
 from edge.measure.types import Rejection, StemObservation, StemPoints
+from edge.measure.uncertainty import psd
 from edge.perception.association import AssociationConfig, CameraCandidate, associate
 from edge.perception.camera_merge import lidar_outside_camera
 from edge.perception.detection import Detection
@@ -71,7 +72,8 @@ class WindowJob:
     camera's view and either the encoded ``frame`` (detected by ``with_detections``) or its
     detections (boxes in original pixels, masks at 1/``mask_scale``). ``part`` (k, n): measure
     only the k-th of n consecutive parts of the window's candidates (every part finds them all;
-    ``merge_parts`` joins the parts' results)."""
+    ``merge_parts`` joins the parts' results). ``pose_jitter_m``: the window's GNSS jitter
+    (edge.pipeline.lidar.Window), booked as random instead of as part of the common bias."""
 
     t_mid_ns: int
     xyz: np.ndarray
@@ -85,6 +87,7 @@ class WindowJob:
     detections: list[Detection] = field(default_factory=list)
     mask_scale: int = 1
     part: tuple[int, int] = (0, 1)
+    pose_jitter_m: float = 0.0
 
 
 @dataclass
@@ -212,7 +215,9 @@ def stem_points(
     counters["candidates"] += len(candidates) + len(image)
     counters["candidates_lidar"] += len(candidates)
     counters["candidates_camera"] += len(image)
-    bias_cov = job.pose_cov_en * settings.gnss_bias_fraction
+    # the jitter varies from one window to the next: the random part, not the common bias
+    bias_cov = psd(job.pose_cov_en * settings.gnss_bias_fraction
+                   - job.pose_jitter_m**2 * np.eye(2))
     points = []
     for cand in [*candidates, *image]:
         from_camera = isinstance(cand, CameraCandidate)

@@ -1,0 +1,115 @@
+"""The local fit of the antenna track (edge.pose.local_fit) and what it does for the LiDAR windows
+of an RTK-float drive: sweeps merged with relative offsets from the fit, the jitter booked as
+random, and a single fix's decimetre jitter still measured sweep by sweep."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edge.pipeline.config import EdgeConfig
+from edge.pipeline.pipeline import Pipeline
+from edge.pipeline.run import rig_of
+from edge.pose.local_fit import fit_track
+from edge.recording import replay
+from edge.sim.gnss import GNSS_MODES, gauss_markov
+from edge.sim.run import SimConfig, simulate
+
+T0_NS = 1_780_000_000_000_000_000
+RATE_HZ = 10.0
+
+
+def _float_track(seed: int, seconds: float = 40.0):
+    """A vehicle accelerating along a gentle curve, seen through RTK-float fixes (the
+    simulator's white noise plus Gauss-Markov drift): times (N,) ns, truth and fixes (N, 2) m."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * RATE_HZ)
+    t_s = np.arange(n) / RATE_HZ
+    truth = np.stack([1.0 * t_s + 0.02 * t_s**2, 0.3 * np.sin(t_s / 6.0)], axis=1)
+    mode = GNSS_MODES["rtk-float"]
+    err = rng.standard_normal((n, 2)) * np.asarray(mode.white_m[:2]) + gauss_markov(
+        rng, n, 1 / RATE_HZ, mode.tau_s, np.asarray(mode.gm_m[:2]))
+    return T0_NS + (t_s * 1e9).astype(np.int64), truth, truth + err
+
+
+def _relative(err: np.ndarray) -> np.ndarray:
+    return err - err.mean(axis=0)
+
+
+def test_the_fit_places_half_a_second_of_sweeps_better_than_the_fixes():
+    rel_fix, rel_fit, predicted, scatter = [], [], [], []
+    for seed in range(8):
+        t, truth, fixes = _float_track(seed)
+        for end in range(30, len(t), 5):
+            fit = fit_track(t, fixes, int(t[end]), span_s=2.0)
+            assert fit is not None
+            mids = t[end - 4:end + 1]  # five sweeps ending at the fix
+            true = truth[end - 4:end + 1]
+            rel_fix.append(_relative(fixes[end - 4:end + 1] - true))
+            rel_fit.append(_relative(fit.at(mids) - true))
+            predicted.append(fit.relative_sigma_m(mids))
+            scatter.append(fit.sigma_m)
+    rms_fix = float(np.sqrt(np.mean(np.square(rel_fix))))
+    rms_fit = float(np.sqrt(np.mean(np.square(rel_fit))))
+    assert rms_fix > 0.02  # the raw fixes blur a merged stem by centimetres
+    assert rms_fit < 0.6 * rms_fix
+    # the fixes' scatter about the fit is about the white part of the fix error (3 cm)
+    assert 0.025 < float(np.median(scatter)) < 0.045
+    # its own prediction is below the gate an RTK-float track has to pass (1 cm)
+    assert float(np.median(predicted)) < 0.01
+
+
+def test_the_fit_reads_only_the_fixes_up_to_its_end():
+    t, _, fixes = _float_track(1, seconds=10.0)
+    end = int(t[60])
+    whole = fit_track(t, fixes, end, span_s=2.0)
+    upto = fit_track(t[:61], fixes[:61], end, span_s=2.0)
+    assert whole is not None and upto is not None
+    np.testing.assert_array_equal(whole.coef, upto.coef)
+    assert fit_track(t[:5], fixes[:5], int(t[4]), span_s=2.0) is None  # too few fixes
+
+
+@pytest.fixture(scope="module")
+def drives(tmp_path_factory):
+    """The same 4 s LiDAR drive under RTK float and under a single fix."""
+    out = {}
+    for mode in ("rtk-float", "single"):
+        d = tmp_path_factory.mktemp(mode)
+        simulate(d, SimConfig(seed=31, seconds=4.0, camera=False, gnss_mode=mode,
+                              progress=False))
+        out[mode] = d / "recording.mcap"
+    return out
+
+
+def _replay(recording, **lidar):
+    config = EdgeConfig()
+    if lidar:
+        from dataclasses import replace
+        config = replace(config, lidar=replace(config.lidar, **lidar))
+    pipeline = Pipeline(rig_of(recording), config, site_origin=config.site.origin)
+    replay(recording, pipeline, config=config.replay, progress=False)
+    pipeline.finish()
+    return pipeline
+
+
+def test_float_sweeps_are_merged_through_the_fit_and_a_single_fix_is_not(drives):
+    merged = _replay(drives["rtk-float"])
+    counters = merged.lidar.counters
+    assert counters["windows_track_fit"] > 0
+    # five sweeps a window, apart from the first 8 fixes' (no fit yet) and the last window
+    assert counters["windows"] < 0.6 * counters["scans"]
+    # the jitter varies between windows: booked as random, taken off the common bias
+    # (past the first 2.5 s, where the fit has its 2 s of fixes)
+    start = min(o.t_ns for o in merged.observations)
+    observations = [o for o in merged.observations if o.t_ns > start + 2_500_000_000]
+    assert observations
+    jitter_var = 0.02**2  # well under the 3 cm white noise the fit reads
+    assert min(float(np.trace(o.cov_en_random)) / 2 for o in observations) > jitter_var
+    apart = _replay(drives["rtk-float"], track_fit_span_s=0.0)
+    assert apart.lidar.counters["windows"] == apart.lidar.counters["scans"]
+    assert apart.lidar.counters["windows_track_fit"] == 0
+    # without the fit the whole receiver sigma is the common bias (gnss_bias_fraction 1)
+    assert np.median([float(np.trace(o.cov_en_random)) / 2
+                      for o in apart.observations]) < jitter_var
+    single = _replay(drives["single"])
+    assert single.lidar.counters["windows"] == single.lidar.counters["scans"]
