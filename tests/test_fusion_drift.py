@@ -171,3 +171,25 @@ def test_a_track_restored_without_drift_moments_keeps_the_full_floor(float_drive
     np.testing.assert_allclose(full, track.s_systematic)
     assert np.trace(averaged[:2, :2]) < np.trace(full[:2, :2])
     assert averaged[2, 2] == full[2, 2]  # DBH does not depend on the GNSS
+
+
+def test_a_receiver_that_claims_too_small_a_sigma_is_caught_by_the_readings_spread():
+    """The drift is 15 cm but the receiver says 5 cm: the readings of a tree spread more than
+    that sigma lets the bias drift, and the position floor takes that spread in. Without it the
+    95 % ellipses cover about a third of the trees."""
+    rng = np.random.default_rng(20261215)
+    trees = [
+        TrueTree(i + 1, 4.0 * i + rng.uniform(-1.0, 1.0), rng.uniform(-3.0, 3.0),
+                 rng.uniform(10.0, 60.0))
+        for i in range(150)
+    ]
+    drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
+                     reported_gnss_sigma_m=0.05)
+    maps = {on: TreeMap(FusionConfig(position_scatter_floor=on)) for on in (True, False)}
+    for treemap in maps.values():
+        for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
+            treemap.update(batch, cov)
+    floored, _ = _position_coverage(maps[True], trees)
+    plain, _ = _position_coverage(maps[False], trees)
+    assert plain < 0.5, plain
+    assert floored > plain + 0.25, (floored, plain)

@@ -62,6 +62,10 @@ class FusionConfig:
         than the model says show an error it does not hold (foliage of tall undergrowth read as
         bark, an occluder, an outline the prior understates), and such an error need not
         average out over the pass. It changes sigmas only.
+    position_scatter_floor: likewise a tree's systematic position variance (per axis) is at
+        least its readings' spread beyond their random noise and what the GNSS bias can drift
+        over their times (edge.fusion.track.Track.reported_floor): a spread the receiver's
+        sigma cannot explain says that sigma is too small. Gating is left as it is.
     """
 
     gate_probability: float = 0.9999
@@ -78,6 +82,7 @@ class FusionConfig:
     shadow_overlap: bool = True
     heading_correction: bool = True
     scatter_floor: bool = True
+    position_scatter_floor: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

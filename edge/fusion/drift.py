@@ -193,6 +193,19 @@ class DriftMoments:
         c = float(np.trace(self.mean_c)) / 2.0
         return c > 0.0 and c >= self.sum_other / self.n
 
+    def unexplained_scatter(self, t_ns: np.ndarray, tau_s: float,
+                            counts: np.ndarray | None = None) -> float:
+        """Per-axis variance (m^2) of the observations about their mean beyond what their random
+        noise and the GNSS bias's drift over their times (at correlation time ``tau_s``, s)
+        explain: scatter - r (1 - 1/n) - c (1 - K(tau)), at least 0; 0 below MIN_OBS_FOR_TAU
+        observations. ``t_ns``, ``counts``: as for :meth:`tau_s`."""
+        if self.n < MIN_OBS_FOR_TAU:
+            return 0.0
+        k = 1.0 if not math.isfinite(tau_s) else float(gm_average_factor(t_ns, tau_s, counts))
+        c = float(np.trace(self.mean_c)) / 2.0
+        r = self.sum_r / self.n
+        return max(0.0, self.scatter - r * (1.0 - 1.0 / self.n) - c * (1.0 - k))
+
     def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None) -> float:
         """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
         1/n) matches the observed one. inf when the scatter is within the random noise, and

@@ -140,13 +140,16 @@ def drive_by(
     sigma_pos_other_m: float = 0.01,
     sigma_dbh_random_cm: float = 1.5,
     sigma_dbh_systematic_cm: float = 0.5,
+    reported_gnss_sigma_m: float | None = None,
 ) -> DriveBy:
     """A vehicle moving east at ``speed_mps`` sees every tree within ``visible_m`` (east
     distance) once per scan. All trees seen at one time share the GNSS bias b(t), a first-order
     Gauss-Markov process of 1-sigma ``gnss_sigma_m`` per axis and correlation time
     ``gnss_tau_s`` (RTK float drifts so); each tree also has a constant systematic error (other
     than GNSS) and each scan an independent one. The observations report the GNSS bias as
-    systematic (the receiver's sigma: what the pipeline does with gnss_bias_fraction 1)."""
+    systematic (the receiver's sigma: what the pipeline does with gnss_bias_fraction 1), of
+    1-sigma ``reported_gnss_sigma_m`` (None: the true ``gnss_sigma_m``; less: a receiver that
+    claims more than it delivers)."""
     truth = np.array([[t.east_m, t.north_m, t.dbh_cm] for t in trees])
     n = len(trees)
     x0 = truth[:, 0].min() - visible_m
@@ -160,8 +163,9 @@ def drive_by(
     bias = lfilter([1.0], [1.0, -phi], steps, axis=0, zi=(phi * b0)[None, :])[0]
     other_pos = rng.normal(0.0, sigma_pos_other_m, (n, 2))
     other_dbh = rng.normal(0.0, sigma_dbh_systematic_cm, n)
-    c_cov = np.eye(2) * gnss_sigma_m**2
-    sys_pos = np.hypot(gnss_sigma_m, sigma_pos_other_m)
+    reported = gnss_sigma_m if reported_gnss_sigma_m is None else reported_gnss_sigma_m
+    c_cov = np.eye(2) * reported**2
+    sys_pos = np.hypot(reported, sigma_pos_other_m)
     batches: list[list[StemObservation]] = []
     covs: list[np.ndarray] = []
     for k, t_s in enumerate(times_s):

@@ -210,6 +210,20 @@ class Track:
             s[:2, :2] = psd_clip(s[:2, :2] - (1.0 - k) * self.drift.mean_c)
         return s
 
+    def reported_floor(self, config: FusionConfig, gnss_tau_s: float = math.inf) -> np.ndarray:
+        """(3, 3) the systematic floor the tree is reported with: :meth:`floor`, its position
+        part with ``config.position_scatter_floor`` raised (isotropically) until its per-axis
+        variance is at least what the readings scatter beyond their random noise and the GNSS
+        drift over their times (DriftMoments.unexplained_scatter). Gating keeps :meth:`floor`."""
+        s = self.floor(gnss_tau_s)
+        if config.position_scatter_floor and self.drift is not None:
+            h = self.history
+            excess = self.drift.unexplained_scatter(h.t_ns, gnss_tau_s, h.counts)
+            add = excess - float(np.trace(s[:2, :2])) / 2.0
+            if add > 0.0:
+                s[:2, :2] += add * np.eye(2)
+        return s
+
     def dbh_floor_var(self, config: FusionConfig, floor: np.ndarray) -> float:
         """The reported DBH systematic variance (cm^2): ``floor[2, 2]`` (:meth:`floor`), with
         ``config.scatter_floor`` at least the readings' heterogeneity beyond what their outline
@@ -314,11 +328,12 @@ class Track:
 
     def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
                  heading: HeadingEstimate | None = None) -> TreeEstimate:
-        """The reported tree: filter state with the systematic floor (:meth:`floor` at the map's
-        GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance. ``heading``: the
-        heading bias to take off (edge.fusion.heading_check; None: none): the position moves by
-        what the bias turned it by less what its readings' corrections took off already (so
-        with None those are undone), and the bias's sigma enters the covariance.
+        """The reported tree: filter state with the systematic floor (:meth:`reported_floor` at
+        the map's GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
+        ``heading``: the heading bias to take off (edge.fusion.heading_check; None: none): the
+        position moves by what the bias turned it by less what its readings' corrections took
+        off already (so with None those are undone), and the bias's sigma enters the
+        covariance.
 
         With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
         come from that temporal filter over the DBH sequence instead; the floor is added alike.
@@ -326,7 +341,7 @@ class Track:
         """
         x = self.x
         p = self._p
-        s = self.floor(gnss_tau_s)
+        s = self.reported_floor(config, gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
         if self.heading is not None and self.heading.n and (heading is not None

@@ -2,8 +2,8 @@
 tree's position and DBH variance (what the wire's sys_pos / sys_dbh carry).
 
 Only the tree map's public state is read (``reported()``, ``gnss_bias_tau_s()``,
-``heading_correction()``, ``Track.floor``, ``Track.dbh_floor_var``, ``Track.estimate``), so a
-unit publishes exactly the trees and sigmas of its own inventory.
+``heading_correction()``, ``Track.reported_floor``, ``Track.dbh_floor_var``,
+``Track.estimate``), so a unit publishes exactly the trees and sigmas of its own inventory.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def own_evidence(tree_map: TreeMap) -> Evidence:
     heading = tree_map.heading_correction(reported)
     for track in reported:
         est = track.estimate(tree_map.config, tau, heading)
-        s = track.floor(tau)
+        s = track.reported_floor(tree_map.config, tau)
         total_pos = float(np.trace(est.cov_en))
         total_dbh = est.sigma_dbh_cm**2
         trees.append(est)

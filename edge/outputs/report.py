@@ -11,7 +11,10 @@ and :meth:`ReportBuilder.build` turns it, with the tree map, into one JSON-ready
   position sigma (m) (the observations' ``budget`` / ``position_budget``), and the RMS reported
   tree sigmas (cm, m), with their random and systematic parts; ``trees_dbh_floor_from_scatter``:
   the reported trees whose DBH floor is their readings' scatter (``[fusion] scatter_floor``:
-  readings that disagree beyond their sigmas, e.g. stems in tall undergrowth);
+  readings that disagree beyond their sigmas, e.g. stems in tall undergrowth), and
+  ``trees_position_floor_from_scatter`` those whose position floor is (``[fusion]
+  position_scatter_floor``: readings spread beyond their noise and the GNSS drift, e.g. a
+  receiver that claims a smaller sigma than it delivers);
 - ``timings_s``: total seconds per named stage and calls;
 - ``temporal_filters``: :func:`edge.fusion.temporal.compare_filters` over the confirmed trees
   (with truth where a truth DBH per tree id is given).
@@ -93,10 +96,11 @@ class ReportBuilder:
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
         tau = treemap.gnss_bias_tau_s()
-        from_scatter = 0
+        from_scatter = pos_from_scatter = 0
         for t in treemap.reported():
-            floor = t.floor(tau)
+            floor, reported = t.floor(tau), t.reported_floor(treemap.config, tau)
             from_scatter += t.dbh_floor_var(treemap.config, floor) > floor[2, 2]
+            pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(floor[:2, :2])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         report: dict[str, Any] = {
             "counts": {
@@ -123,6 +127,7 @@ class ReportBuilder:
                 "tree_dbh_sigma_cm_rms": _rms_array(tree_dbh),
                 "tree_position_sigma_m_rms": _rms_array(tree_pos),
                 "trees_dbh_floor_from_scatter": int(from_scatter),
+                "trees_position_floor_from_scatter": int(pos_from_scatter),
             },
             "timings_s": {
                 k: {"total": self._seconds[k], "calls": self._calls[k]}
