@@ -207,7 +207,8 @@ def test_a_replay_takes_the_drives_heading_bias_off_and_reports_the_offset_that_
     assert abs(check["heading_bias_deg"] - 0.6) < 0.1  # the simulator's stems: within 0.1 deg
     saved = json.loads((tmp_path / "first" / "report.json").read_text())["heading_check"]
     assert saved == check
-    off = EdgeConfig(fusion=FusionConfig(heading_correction=False))
+    # left in, and without the position scatter floor, which catches part of it (below)
+    off = EdgeConfig(fusion=FusionConfig(heading_correction=False, position_scatter_floor=False))
     left = run_replay(biased_drive, tmp_path / "left", config=off, progress=False)
     assert not left.report["heading_check"]["applied"]
     # the bias taken off: the trees within 15 m where they are, their ellipses honest again
@@ -215,6 +216,14 @@ def test_a_replay_takes_the_drives_heading_bias_off_and_reports_the_offset_that_
     assert taken.n_matched == kept.n_matched >= 8
     assert kept.position_rmse_m > 0.06 and kept.position_coverage_95 < 0.85
     assert taken.position_rmse_m < 0.04 and taken.position_coverage_95 >= 0.9
+    # left in with the floor: the readings' spread as the view turns about the antenna widens
+    # the ellipses of the trees it moves (the bias itself stays in the positions)
+    floored = run_replay(biased_drive, tmp_path / "floored", progress=False,
+                         config=EdgeConfig(fusion=FusionConfig(heading_correction=False)))
+    widened = _positions(floored, biased_drive)
+    assert widened.position_rmse_m == pytest.approx(kept.position_rmse_m, abs=1e-9)
+    assert widened.position_coverage_95 > kept.position_coverage_95
+    assert floored.report["uncertainty_budget"]["trees_position_floor_from_scatter"] > 0
     # the rig offset the report names removes it at the source: nothing left to take off
     rig = rig_of(biased_drive)
     assert rig.gnss is not None
