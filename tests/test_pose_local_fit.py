@@ -4,6 +4,8 @@ random, and a single fix's decimetre jitter still measured sweep by sweep."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -82,10 +84,9 @@ def drives(tmp_path_factory):
 
 
 def _replay(recording, **lidar):
+    """The LiDAR-only pipeline over ``recording`` with ``[lidar]`` settings changed."""
     config = EdgeConfig()
-    if lidar:
-        from dataclasses import replace
-        config = replace(config, lidar=replace(config.lidar, **lidar))
+    config = replace(config, lidar=replace(config.lidar, **lidar))
     pipeline = Pipeline(rig_of(recording), config, site_origin=config.site.origin)
     replay(recording, pipeline, config=config.replay, progress=False)
     pipeline.finish()
