@@ -202,9 +202,13 @@ class DriftMoments:
         if self.n < MIN_OBS_FOR_TAU:
             return 0.0
         k = 1.0 if not math.isfinite(tau_s) else float(gm_average_factor(t_ns, tau_s, counts))
+        c, excess = self._bias_and_excess()
+        return max(0.0, excess - c * (1.0 - k))
+
+    def _bias_and_excess(self) -> tuple[float, float]:
+        """(c, the scatter beyond the random noise, scatter - r (1 - 1/n)), per axis, m^2."""
         c = float(np.trace(self.mean_c)) / 2.0
-        r = self.sum_r / self.n
-        return max(0.0, self.scatter - r * (1.0 - 1.0 / self.n) - c * (1.0 - k))
+        return c, self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
 
     def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None) -> float:
         """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
@@ -214,8 +218,7 @@ class DriftMoments:
         would average away the very bias the scatter shows is larger. ``t_ns``: the
         observation times, or the times of entries of ``counts`` observations each
         (edge.fusion.history)."""
-        c = float(np.trace(self.mean_c)) / 2.0
-        excess = self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
+        c, excess = self._bias_and_excess()
         if c <= 0.0 or excess <= 0.0:
             return math.inf
         # c (1 - K(tau)) decreases with tau: the last grid tau whose prediction reaches the

@@ -67,11 +67,16 @@ class Scan:
     pose_sigma_m: float  # GNSS horizontal 1-sigma at the scan (m)
     antenna_en: np.ndarray  # (2,) the GNSS antenna's east/north the deskew used at mid scan (m)
     mergeable: bool  # whether it may join a window of several scans (LidarConfig)
-    jitter_m: float  # the fixes' 1-sigma scatter about the track fit ending here (m; 0: none)
+    track_fit: TrackFit | None  # the fit ending at it, where its fix was not good enough as is
 
     @property
     def t_mid_ns(self) -> int:
         return (self.t_first_ns + self.t_last_ns) // 2
+
+    @property
+    def jitter_m(self) -> float:
+        """The fixes' 1-sigma scatter about its track fit (m; 0 without one)."""
+        return 0.0 if self.track_fit is None else self.track_fit.sigma_m
 
 
 @dataclass(frozen=True)
@@ -210,20 +215,20 @@ class LidarIntake:
                     *self._merge_check(sigma, mid, t_last))
 
     def _merge_check(self, pose_sigma_m: float, t_mid_ns: int,
-                     t_last_ns: int) -> tuple[bool, float]:
-        """(whether a scan may be merged, the fixes' jitter there in m). It may where its fix is
-        good enough as it is (LidarConfig), or where the track fit ending at it places the
+                     t_last_ns: int) -> tuple[bool, TrackFit | None]:
+        """(whether a scan may be merged, the track fit ending at it). It may where its fix is
+        good enough as it is (LidarConfig; no fit then), or where the track fit places the
         window it may close (``window_scans`` scans back from it, one scan period apart) well
-        enough relative to each other. The jitter is that fit's scatter (0 without a fit)."""
+        enough relative to each other."""
         cfg = self.config
         if pose_sigma_m <= cfg.merge_max_pose_sigma_m:
-            return True, 0.0
+            return True, None
         fit = self._track_fit(t_last_ns)
         if fit is None:
-            return False, 0.0
+            return False, None
         period = 2 * (t_last_ns - t_mid_ns)
         mids = t_mid_ns - period * np.arange(cfg.window_scans, dtype=np.int64)
-        return fit.relative_sigma_m(mids) <= cfg.merge_max_relative_sigma_m, fit.sigma_m
+        return fit.relative_sigma_m(mids) <= cfg.merge_max_relative_sigma_m, fit
 
     def _track_fit(self, t_end_ns: int) -> TrackFit | None:
         if self.config.track_fit_span_s <= 0:
@@ -235,11 +240,11 @@ class LidarIntake:
         """(k, 2) east/north (m) to add to each scan so that they sit relative to each other
         as the track fit ending at the last one places them (the point-weighted mean offset is
         zero: the window's absolute position stays the fixes'); None where no scan needs it."""
-        if len(scans) < 2 or all(
-                s.pose_sigma_m <= self.config.merge_max_pose_sigma_m for s in scans):
+        if len(scans) < 2 or all(s.track_fit is None for s in scans):
             return None
-        fit = self._track_fit(scans[-1].t_last_ns)
-        if fit is None:  # only if the fixes were trimmed since: merge as they are
+        # the last scan's own fit; fitted here where its fix was good enough as it was
+        fit = scans[-1].track_fit or self._track_fit(scans[-1].t_last_ns)
+        if fit is None:
             return None
         mids = np.array([s.t_mid_ns for s in scans], np.int64)
         offsets = fit.at(mids) - np.stack([s.antenna_en for s in scans])
