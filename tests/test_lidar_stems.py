@@ -190,3 +190,48 @@ def test_a_stem_with_one_ring_in_the_band_is_left_to_its_column() -> None:
                        LidarStemConfig(), rejections)
     assert [(round(f.east_m), round(f.north_m)) for f in found] == [(4, -1)]
     assert rejections["not_a_column"] == 1
+
+
+def foliage(rng, centre, radius, n):
+    """n points spread through a ball of leaves of ``radius`` m centred at breast height."""
+    p = rng.uniform(-1, 1, (4 * n, 3))
+    p = p[np.linalg.norm(p, axis=1) <= 1][:n]
+    xy = centre + radius * p[:, :2]
+    return np.column_stack([xy, ground(*xy.T) + 1.1 + 0.8 * p[:, 2]])
+
+
+def test_a_stem_in_undergrowth_is_split_out_of_the_foliage_touching_it() -> None:
+    """A shrub touching a stem links its leaves to the bark at the 8 cm link, into a cluster too
+    wide for a stem. Split at ``clutter_link_m`` the stem comes out of it, marked cluttered (its
+    readings then book the clutter stage). Over 20 windows, each with the stem and alone: split,
+    the stem is found in at least 17 (whole, in at most 3), and a part of the foliage passes
+    for a stem in at most one window in five of each kind (19, 1 and 3, 1 here; in one window
+    only: the fusion confirms a tree over several)."""
+    found = {"whole": 0, "split": 0}
+    false = {"stem": 0, "shrub": 0}
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        stem = visible_arc(rng, np.array([5.0, 0.0]), 0.15, np.arange(0.4, 2.4, 0.12),
+                           noise=0.01)
+        bush = foliage(rng, np.array([5.0, 0.62]), 0.5, 600)
+        g = rng.uniform(-2, 2, (6000, 2)) + np.array([5.0, 0.0])
+        soil = np.column_stack([g, ground(*g.T)])
+        for kind, pts in (("stem", np.concatenate([stem, bush, soil])),
+                          ("shrub", np.concatenate([bush, soil]))):
+            sensors = np.broadcast_to(SENSOR, pts.shape)
+            gz = ground(pts[:, 0], pts[:, 1])
+            hits = {}
+            for how, link in (("whole", 0.0), ("split", 0.04)):
+                stems = find_stems(pts, sensors, gz, LidarStemConfig(clutter_link_m=link),
+                                   Counter())
+                hits[how] = [s for s in stems if np.hypot(s.east_m - 5.0, s.north_m) < 0.05]
+                assert all(abs(s.radius_m - 0.15) < 0.04 for s in hits[how])
+                if how == "split":
+                    false[kind] += len(stems) > len(hits[how])
+                if kind == "stem":
+                    found[how] += bool(hits[how])
+            # what only the split finds is marked cluttered; what the whole cluster gives is not
+            assert not any(s.cluttered for s in hits["whole"])
+            assert all(s.cluttered for s in hits["split"]) or hits["whole"]
+    assert found["split"] >= 17 and found["whole"] <= 3
+    assert false["stem"] <= 4 and false["shrub"] <= 4

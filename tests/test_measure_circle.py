@@ -3,6 +3,8 @@ robust loss ignores mixed pixels, the Jacobian covariance matches a Monte Carlo 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -11,6 +13,7 @@ from hypothesis import strategies as st
 
 from edge.measure.circle import (
     algebraic_fit,
+    behind_circle,
     fit_geometric,
     fit_pratt,
     fit_robust,
@@ -245,3 +248,33 @@ def test_the_plain_circle_fit_is_the_papers_baseline():
                            range_sigma_m=0.005, angle_sigma_rad=0.002)
     assert abs(robust.radius - 0.2) < 0.01
     assert plain_circle_fit(xy)[2] - 0.2 > 0.02
+
+
+def test_points_behind_a_stem_as_its_sensor_sees_it_are_flagged():
+    """behind_circle: of points all round a leaning circle, exactly those its sensor's rays reach
+    only through the stem (the ray meets the circle nearer first) are flagged, the visible side
+    is not; the leaning axis is followed with height, each point is judged from its own sensor,
+    and a tolerance keeps the samples just beyond the tangent points."""
+    r = 0.2
+    z = np.repeat([-0.3, 0.0, 0.3], 360)
+    t = np.tile(np.radians(np.arange(360) + 0.5), 3)
+    fit = fit_geometric(arc(0.0, 0.0, r, 0.0, 2 * np.pi, 90), np.zeros(90), 0.0, (0, 0, r),
+                        np.full(90, 0.01))
+    fit = dataclasses.replace(fit, params=np.array([0.0, 0.0, r, 0.2, 0.1]))
+    centre = z[:, None] * np.array([0.2, 0.1])
+    xy = centre + r * np.column_stack([np.cos(t), np.sin(t)])
+    for sensor_xy in ([5.0, 0.0], [-3.0, 4.0]):
+        sensor = np.broadcast_to(sensor_xy, xy.shape)
+        # the ray sensor -> point first meets the circle at the nearer root of |s + u d - c| = r
+        d = xy - sensor
+        length = np.linalg.norm(d, axis=1)
+        u = d / length[:, None]
+        b = np.sum(u * (sensor - centre), axis=1)
+        first = -b - np.sqrt(b * b - (np.sum((sensor - centre) ** 2, axis=1) - r * r))
+        hidden = first < length - 1e-6
+        assert np.array_equal(behind_circle(fit, xy, z, sensor, 0.0), hidden)
+        assert 0.5 < hidden.mean() < 0.55  # 5 m away a 0.2 m stem shows 47 % of its girth
+        near_tangent = np.abs(np.sum((xy - centre) * (sensor - centre), axis=1)
+                              / np.linalg.norm(sensor - centre, axis=1) - r * r
+                              / np.linalg.norm(sensor - centre, axis=1)) < 0.05
+        assert not (behind_circle(fit, xy, z, sensor, 0.05) & near_tangent).any()

@@ -52,8 +52,10 @@ def filter_noise(obs: StemObservation) -> np.ndarray:
     itself. (On eight simulated drives, weighted by the random part alone the fused DBH MAE
     rose from 1.16 to 1.18 cm, by 0.14 cm on one.)"""
     cov = np.zeros((3, 3))
-    cov[:2, :2] = np.asarray(obs.cov_en_random, dtype=np.float64)
-    cov[2, 2] = obs.sigma_dbh_random_cm**2 + obs.budget.get("footprint", 0.0) ** 2
+    clutter_m = obs.position_budget.get("clutter", 0.0)
+    cov[:2, :2] = np.asarray(obs.cov_en_random, dtype=np.float64) + clutter_m**2 * np.eye(2)
+    cov[2, 2] = (obs.sigma_dbh_random_cm**2 + obs.budget.get("footprint", 0.0) ** 2
+                 + obs.budget.get("clutter", 0.0) ** 2)
     return cov
 
 

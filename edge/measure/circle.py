@@ -215,6 +215,19 @@ def circle_residuals(fit: CircleFit, xy: np.ndarray, z: np.ndarray) -> np.ndarra
     return np.hypot(d[:, 0], d[:, 1]) - fit.radius
 
 
+def behind_circle(fit: CircleFit, xy: np.ndarray, z: np.ndarray, sensor_xy: np.ndarray,
+                  tol_m: float) -> np.ndarray:
+    """(N,) True for the points (EN m, heights m) that lie on the far side of a fitted leaning
+    circle as seen from their own sensor positions (EN m), beyond the tangent points by more
+    than tol_m: an opaque stem gives no echo from there, so they are clutter (foliage wrapping
+    the stem, a neighbour behind it)."""
+    c = fit.params[:2] + (np.asarray(z) - fit.z_ref)[:, None] * fit.params[3:5]
+    to_sensor = sensor_xy - c
+    d = np.maximum(np.hypot(to_sensor[:, 0], to_sensor[:, 1]), fit.radius)
+    along = np.add.reduce((xy - c) * to_sensor, axis=1) / d
+    return along < fit.radius**2 / d - tol_m
+
+
 def fit_robust(
     xy: np.ndarray,
     z: np.ndarray,

@@ -82,6 +82,7 @@ class MeasureConfig:
     taper_cm_per_m: float = 1.0  # stem taper, DBH cm per m of height
     seg_dbh_gain: float = 0.5  # sigma_DBH = gain x seg_uncertainty x DBH
     seg_pos_gain: float = 0.25  # sigma_pos = gain x seg_uncertainty x DBH
+    clutter_dbh_rel: float = 0.1  # DBH 1-sigma / DBH of a stem split out of foliage (cluttered)
     # --- residual correction (edge.measure.correction; models/residual/README.md) ---
     correction_enabled: bool = False  # off: the uncorrected estimate, no "correction" term
     correction_model: str = ""  # ONNX file; "" = the repository's models/residual/residual.onnx

@@ -136,6 +136,29 @@ def edge_offset_moments(
     return mean, np.sqrt(np.maximum(var, 0.0))
 
 
+def edge_samples(
+    xy: np.ndarray, sensor_xy: np.ndarray, rings: np.ndarray, mask: np.ndarray, *,
+    exit_width_m: float, divergence_rad: float, widening: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The circle fits' view of the edge samples of the points ``mask`` (N,) selects (EN m, their
+    sensors' EN m, ring labels): per point (N,), the expected outward radial offset (m) and its
+    1-sigma (m) of a sample within w of its ring's outermost one (edge_geometry,
+    edge_offset_moments; 0 elsewhere), and its silhouette side as a group of errors common to
+    its points (the widening of one side is one physical error for all its rings: the same
+    background behind it; -1 for points off the edges)."""
+    n = len(xy)
+    lat, w_fp, st_fp = np.full(n, np.inf), np.zeros(n), np.zeros(n)
+    side = np.zeros(n, dtype=np.int64)
+    lat[mask], w_fp[mask], st_fp[mask], side[mask] = edge_geometry(
+        xy[mask], sensor_xy[mask], rings[mask], exit_width_m=exit_width_m,
+        divergence_rad=divergence_rad)
+    offsets, sigmas = np.zeros(n), np.zeros(n)
+    clip = lat < w_fp
+    offsets[clip], sigmas[clip] = edge_offset_moments(lat[clip], w_fp[clip], st_fp[clip],
+                                                      widening=widening)
+    return offsets, sigmas, np.where(clip, side, -1)
+
+
 @dataclass(frozen=True)
 class ExtremeEstimate:
     """Extreme-points (silhouette) estimate of one stem section.

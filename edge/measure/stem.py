@@ -18,6 +18,7 @@ from edge.measure.arrays import group_medians, median
 from edge.measure.candidates import circle_candidate, extreme_candidate
 from edge.measure.circle import (
     CircleFit,
+    behind_circle,
     circle_residuals,
     fit_robust,
     plain_circle_fit,
@@ -26,12 +27,7 @@ from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
 from edge.measure.correction import Corrector, corrector_for
 from edge.measure.errors import MeasureError
-from edge.measure.extreme import (
-    edge_geometry,
-    edge_offset_moments,
-    extreme_points_diameter,
-    ring_labels,
-)
+from edge.measure.extreme import edge_samples, extreme_points_diameter, ring_labels
 from edge.measure.gates import (
     arc_coverage,
     arc_degrees,
@@ -126,34 +122,33 @@ def measure_stem(
         return Rejection(reason, f"{band.n} points in the band's main cluster")
     # rings are per (sweep, laser): each sweep of a window sees the stem from its own position
     rings = ring_labels(xyz, sensor, cfg.ring_gap_rad, sweep)
-    # edge samples (a footprint clipping a ring's silhouette) lie off the surface, outward: the
-    # circle fits take their expected offset and spread from the beam geometry (edge_geometry)
-    lat = np.full(len(xyz), np.inf)
-    w_fp = np.zeros(len(xyz))
-    st_fp = np.zeros(len(xyz))
-    side = np.zeros(len(xyz), dtype=np.int64)
-    lat[own], w_fp[own], st_fp[own], side[own] = edge_geometry(
-        xy_all[own], sxy_all[own], rings[own], exit_width_m=cfg.beam_exit_width_m,
-        divergence_rad=cfg.beam_divergence_rad)
-    # samples within w of the outermost one may be off the surface (edge_offset_moments): fitted
-    # with their expected outward offset and its spread added to their radial sigma
-    off_all = np.zeros(len(xyz))
-    ext_all = np.zeros(len(xyz))
-    clip = lat < w_fp
-    off_all[clip], ext_all[clip] = edge_offset_moments(lat[clip], w_fp[clip], st_fp[clip],
-                                                       widening=cfg.footprint_widening)
-    # the widening of one silhouette side is one physical error for all its rings (the same
-    # background behind it): a group of the fit's common errors
-    grp_all = np.where(clip, side, -1)
-    surf = band.mask  # all band points: edge samples enter with their offsets and sigmas
-    bxy, bz = xy_all[surf], xyz[surf, 2]
-    try:
-        fit = _fit(bxy, bz, z_ref, sxy_all[surf], points, cfg,
-                   offsets=off_all[surf], extra=ext_all[surf],
-                   groups=grp_all[surf])
-    except MeasureError as exc:
-        return Rejection("fit_failed", str(exc))
-    tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
+    init, n_hidden = None, 0
+    while True:
+        # edge samples (a footprint clipping a ring's silhouette) lie off the surface, outward:
+        # the circle fits take their expected offset, its spread added to their radial sigma
+        # and their silhouette side as a group of common errors (edge_samples)
+        off_all, ext_all, grp_all = edge_samples(
+            xy_all, sxy_all, rings, own, exit_width_m=cfg.beam_exit_width_m,
+            divergence_rad=cfg.beam_divergence_rad, widening=cfg.footprint_widening)
+        surf = band.mask  # all band points: edge samples enter with their offsets and sigmas
+        bxy, bz = xy_all[surf], xyz[surf, 2]
+        try:
+            fit = _fit(bxy, bz, z_ref, sxy_all[surf], points, cfg, init=init,
+                       offsets=off_all[surf], extra=ext_all[surf], groups=grp_all[surf])
+        except MeasureError as exc:
+            return Rejection("fit_failed", str(exc))
+        tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
+        # no echo comes from an opaque stem's far side: points there are clutter (foliage
+        # around the stem, a neighbour behind it), left out and the fit redone from this one
+        hidden = own & behind_circle(fit, xy_all, xyz[:, 2], sxy_all, tol)
+        if init is not None or not hidden.any():
+            break
+        n_hidden = int(np.count_nonzero(hidden))
+        own &= ~hidden
+        band = Band(band.mask & own, band.low_m, band.high_m)
+        if (reason := too_few_points(band.n, cfg.min_band_points)) is not None:
+            return Rejection(reason, f"{band.n} points in the band in front of the stem")
+        init = tuple(fit.params[:3])
     resid_all = circle_residuals(fit, xy_all, xyz[:, 2])
     inl = np.abs(resid_all[surf]) < tol
     ixy = bxy[inl]
@@ -323,6 +318,10 @@ def measure_stem(
                                               cfg.seg_pos_gain)
     var["segmentation"] = s_seg_d**2
     cov["segmentation"] = s_seg_p**2 * np.eye(2)
+    if points.cluttered:
+        s_clutter = cfg.clutter_dbh_rel * dbh_cm
+        var["clutter"] = s_clutter**2
+        cov["clutter"] = unc.view_cov(view, s_clutter / 200.0, s_clutter / 400.0)
     pose_rand, pose_sys = unc.pose_terms(points.pose_cov_en, points.pose_bias_cov_en,
                                          points.heading_sigma_rad, view, range_m)
     cov["pose"] = pose_rand + pose_sys
@@ -356,6 +355,8 @@ def measure_stem(
         "n_rejected_candidates": float(len(rec.rejected)),
         "ground_measured": float(ground_measured),
         "seg_uncertainty": float(points.seg_uncertainty),
+        "cluttered": float(points.cluttered),
+        "n_hidden": float(n_hidden),
         "detection_score": float(points.detection_score),
         "box_size_px": float("nan") if points.box_size_px is None else float(points.box_size_px),
         "uncorrected_dbh_cm": dbh_cm,
@@ -371,10 +372,10 @@ def measure_stem(
     var["correction"] = float(s_corr) ** 2
 
     random_d = var["lidar"] + var["fit"] + var["segmentation"]
-    sys_d = (var["footprint"] + var["shape"] + var["extrinsic"] + var["pose"]
+    sys_d = (var["footprint"] + var["clutter"] + var["shape"] + var["extrinsic"] + var["pose"]
              + var["correction"])
     cov_random = cov["lidar"] + cov["fit"] + cov["segmentation"] + pose_rand
-    cov_sys = cov["shape"] + cov["extrinsic"] + pose_sys
+    cov_sys = cov["shape"] + cov["clutter"] + cov["extrinsic"] + pose_sys
     return StemObservation(
         t_ns=int(points.t_ns),
         east_m=float(centre[0]),

@@ -43,6 +43,8 @@ class StemPoints:
     #   point came from; rings and silhouettes are per sweep, since the sensor moves between them
     lean: tuple[float, float] = (0.0, 0.0)  # the stem finder's lean (dx/dz, dy/dz): the fits'
     #   lean prior is centred there
+    cluttered: bool = False  # the finder split the stem out of foliage touching it (budget
+    #   stage "clutter")
 
     def finite_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xyz, sensor_xyz, sweep) as float64 / int64 arrays, the rows with a non-finite

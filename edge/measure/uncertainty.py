@@ -8,13 +8,17 @@ Stages (the names of StemObservation.budget / position_budget):
   stem; DBH only, its share of the centre stays in lidar). The widening lies in [0, w] and is
   corrected by footprint_widening x w (MeasureConfig; the midpoint by default, see
   edge.measure.extreme); each reading books the largest variance a distribution on that
-  interval can have, w^2 / 4, all of it systematic (FOOTPRINT_COMMON = 1): how much of the
-  footprint has to clip the stem before the return fires is a matter of the sensor's detection
-  threshold, the bark's reflectivity and the range, which a stem's readings share. Booked as
-  random it was averaged away over the 40-60 readings of a far stem (on eight simulated drives
-  the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma, 95 % coverage 0.74);
-  with a uniform's w^2 / 12 common (the last version) 1.20x (0.89); all of it common, with the
-  outline averaged over the view directions (shape), 1.12x (0.91).
+  interval can have, w^2 / 4, half of it systematic (FOOTPRINT_COMMON = 0.5) and half random:
+  how much of the footprint has to clip the stem before the return fires is a matter of the
+  sensor's detection threshold, the bark's reflectivity and the range, which a stem's readings
+  share, and of the background behind each edge, which changes from one reading to the next.
+  Booked all random it was averaged away over the 40-60 readings of a far stem (on eight
+  simulated drives the fused DBH of stems 9-12 m from the path erred by 1.42x its sigma, 95 %
+  coverage 0.74); with a uniform's w^2 / 12 common 1.20x (0.89); all of it common, with the
+  outline averaged over the view directions (shape), 1.12x (0.91). With the readings' scatter
+  floor of the fusion (2026-12-24) all of it common over-covered (21 drives within 15 m: 0.986,
+  z rms 0.81; the four held-out drives 1.00), and half of it covers 0.95-0.97, also where the
+  correction is off by half the footprint (README, "footprint's common share").
 - fit: the residual scatter beyond that noise (mixed pixels, bark, clutter kept by the robust loss),
   i.e. s^2 (J^T J)^-1 minus the LiDAR part, clipped at zero; plus the noise share of the
   candidates' disagreement beyond their sigmas (the PDG scale factor, see shape).
@@ -40,13 +44,21 @@ Stages (the names of StemObservation.budget / position_budget):
   IoU) x DBH: an IoU of 1 - u for a mask across a stem of width W means edge errors with
   |d1| + |d2| = u W; the LiDAR selection and robust fit undo about half (gain 0.5 on DBH, 0.25 on
   the centre).
+- clutter: a stem the LiDAR-only finder split out of a cluster too wide for a stem (foliage of
+  undergrowth touching the bark, StemPoints.cluttered): the foliage in front of the bark that the
+  split leaves with it reads as bark. sigma_DBH = clutter_dbh_rel x DBH (config, 0.1: on our
+  simulated drives stems inside a tall shrub read +2.0 cm biased, MAE 3.0 cm, on 20-30 cm), the
+  position along the line of sight by half that (the radius error), across by a quarter (as
+  shape). Systematic: the same shrub stands in front of every reading; the fusion also weighs
+  such readings down by it (edge.fusion.observation.filter_noise), so where the stem was found
+  clear of the foliage too those readings count.
 - pose: GNSS/IMU: pose_cov_en (its bias part systematic) and heading sigma x range across the line
   of sight (systematic: headings drift slowly); no DBH term (a rigid shift keeps the shape).
 - correction: the Corrector's own sigma (0 for the identity).
 
 Random between scans: lidar, fit, segmentation, the non-bias part of pose. Systematic (common to all
-scans of a tree): footprint, shape, extrinsic, pose bias and heading, correction; shape's outline
-harmonics common to the scans from one view direction only.
+scans of a tree): footprint, clutter, shape, extrinsic, pose bias and heading, correction; shape's
+outline harmonics common to the scans from one view direction only.
 """
 
 from __future__ import annotations
@@ -70,9 +82,9 @@ __all__ = [
 ]
 
 #: the share of the footprint widening's variance common to a stem's readings (module doc)
-FOOTPRINT_COMMON = 1.0
+FOOTPRINT_COMMON = 0.5
 
-STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "pose", "fit", "shape",
+STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "clutter", "pose", "fit", "shape",
           "correction")
 
 #: the outline harmonics k of the shape prior (config shape_harmonic_rms) and of the tables' columns

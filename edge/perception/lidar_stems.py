@@ -20,6 +20,11 @@ stem when it passes shape and verticality checks:
   lean error and taper) over at least ``min_column_span_m`` of height; a fragment of foliage
   that happens to fit an arc does not continue up and down as a stem does.
 
+A cluster too wide for a stem (undergrowth against a stem links its leaves to the bark) is
+linked again at ``clutter_link_m`` and each part checked the same way (rejections counted as
+``split_<reason>``); a stem found so is marked ``cluttered``, and its readings book the budget's
+clutter stage (edge.measure.uncertainty) for the foliage the split leaves with the bark.
+
 Each accepted stem is handed to measurement with the points of its column (0.3-2.5 m above
 ground, around the leaning axis) so the breast-height band and its neighbouring slices can be
 fitted. Rejections are counted by reason.
@@ -42,6 +47,7 @@ class LidarStemConfig:
     column_low_m: float = 0.3
     column_high_m: float = 2.5
     link_m: float = 0.08
+    clutter_link_m: float = 0.04  # a too-wide cluster is split at this link (0: never)
     min_points: int = 12
     max_dbh_m: float = 0.9
     min_radius_m: float = 0.035
@@ -76,6 +82,7 @@ class StemCandidate:
     ground_z: float
     index: np.ndarray  # indices into the window's points of the column around the stem
     lean: tuple[float, float] = (0.0, 0.0)
+    cluttered: bool = False  # split out of a cluster too wide for a stem (foliage touching it)
 
 
 def kasa_circle(xy: np.ndarray) -> tuple[float, float, float, float]:
@@ -124,31 +131,62 @@ def find_stems(
     for comp in np.flatnonzero(sizes >= c.min_points):
         members = band[order[starts[comp] : starts[comp + 1]]]
         reason = _check(xyz[members], sensor_xyz[members], c)
-        if isinstance(reason, str):
+        parts = [(members, reason, "")]
+        if reason == "too_wide" and c.clutter_link_m > 0:
+            # undergrowth against a stem links its foliage to the bark at link_m: the stem may
+            # be a part of its own at a shorter link (its rejections counted as "split_...")
             rejections[reason] += 1
-            continue
-        cx, cy, r, lean, z_mid = reason
-        if column_xy is None:
-            column_xy = xyz[column_idx, 0], xyz[column_idx, 1]
-        # the column's points within r + 15 cm of the axis (squared distances, as a k-d tree's
-        # ball query compares them; a handful of stems per window needs no tree)
-        reach = r + 0.15
-        ax, ay = cx, cy
-        if lean != (0.0, 0.0):
-            dz = xyz[column_idx, 2] - z_mid
-            ax, ay = cx + lean[0] * dz, cy + lean[1] * dz
-        near = column_idx[(column_xy[0] - ax) ** 2 + (column_xy[1] - ay) ** 2 <= reach * reach]
-        column, surface = _column_reason(xyz[near], h[near], (cx, cy, r, z_mid), lean, c)
-        if column is not None:
-            rejections[column] += 1
-            continue
-        if lean != (0.0, 0.0):  # measured again over the column's surface: twice the band's span
-            lean = _drift(surface[:, :2], surface[:, 2] - z_mid)
-        # a band point's ground is known (np.median: np.nanmedian's value, without its NaN scan)
-        found.append(StemCandidate(cx, cy, r, float(np.median(ground_z[members])), np.sort(near),
-                                   lean))
+            parts = [(part, _check(xyz[part], sensor_xyz[part], c), "split_")
+                     for part in _split(xyz[members, :2], members, c)]
+        for part, reason, prefix in parts:
+            if isinstance(reason, str):
+                rejections[prefix + reason] += 1
+                continue
+            if column_xy is None:
+                column_xy = xyz[column_idx, 0], xyz[column_idx, 1]
+            stem = _column_stem(xyz, h, ground_z, part, column_idx, column_xy, reason, c,
+                                rejections, prefix)
+            if stem is not None:
+                found.append(stem)
     rejections["small_cluster"] += int(np.sum(sizes < c.min_points))
     return found
+
+
+def _split(xy: np.ndarray, members: np.ndarray, c: LidarStemConfig) -> list[np.ndarray]:
+    """The parts of a too-wide cluster (points xy (N, 2) m, window indices ``members``) linked
+    at ``clutter_link_m`` that have enough points for a stem."""
+    n_comp, labels = link_components(xy, c.clutter_link_m)
+    sizes = np.bincount(labels, minlength=n_comp)
+    return [members[labels == k] for k in np.flatnonzero(sizes >= c.min_points)]
+
+
+def _column_stem(
+    xyz: np.ndarray, h: np.ndarray, ground_z: np.ndarray, members: np.ndarray,
+    column_idx: np.ndarray, column_xy: tuple[np.ndarray, np.ndarray],
+    circle: tuple[float, float, float, tuple[float, float], float], c: LidarStemConfig,
+    rejections: Counter[str], prefix: str = "",
+) -> StemCandidate | None:
+    """The stem of a band cluster (window indices ``members``) whose circle ``circle`` (_check)
+    passed, if its column passes too (else the reason, after ``prefix``, is counted and None
+    returned); a prefix marks a part of a split cluster, and the stem cluttered."""
+    cx, cy, r, lean, z_mid = circle
+    # the column's points within r + 15 cm of the axis (squared distances, as a k-d tree's
+    # ball query compares them; a handful of stems per window needs no tree)
+    reach = r + 0.15
+    ax, ay = cx, cy
+    if lean != (0.0, 0.0):
+        dz = xyz[column_idx, 2] - z_mid
+        ax, ay = cx + lean[0] * dz, cy + lean[1] * dz
+    near = column_idx[(column_xy[0] - ax) ** 2 + (column_xy[1] - ay) ** 2 <= reach * reach]
+    column, surface = _column_reason(xyz[near], h[near], (cx, cy, r, z_mid), lean, c)
+    if column is not None:
+        rejections[prefix + column] += 1
+        return None
+    if lean != (0.0, 0.0):  # measured again over the column's surface: twice the band's span
+        lean = _drift(surface[:, :2], surface[:, 2] - z_mid)
+    # a band point's ground is known (np.median: np.nanmedian's value, without its NaN scan)
+    return StemCandidate(cx, cy, r, float(np.median(ground_z[members])), np.sort(near), lean,
+                         cluttered=bool(prefix))
 
 
 def _column_reason(

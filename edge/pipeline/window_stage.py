@@ -239,5 +239,6 @@ def stem_points(
             source="camera" if from_camera else "lidar",
             sweep=job.sweep[cand.index],
             lean=cand.lean,
+            cluttered=not from_camera and cand.cluttered,
         ))
     return points
