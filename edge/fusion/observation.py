@@ -50,7 +50,9 @@ def filter_noise(obs: StemObservation) -> np.ndarray:
     booked systematic (the floor), but it grows with the range, so it still marks a far
     reading as worth less than a near one; counted in both, it is over-stated by 1 / n of
     itself. (On eight simulated drives, weighted by the random part alone the fused DBH MAE
-    rose from 1.16 to 1.18 cm, by 0.14 cm on one.)"""
+    rose from 1.16 to 1.18 cm, by 0.14 cm on one.) Likewise the clutter stage of a stem split
+    out of foliage (budget "clutter"; in the position as its per-axis sigma, isotropic), so
+    that a tree also seen clear of the foliage leans on those readings."""
     cov = np.zeros((3, 3))
     clutter_m = obs.position_budget.get("clutter", 0.0)
     cov[:2, :2] = np.asarray(obs.cov_en_random, dtype=np.float64) + clutter_m**2 * np.eye(2)
