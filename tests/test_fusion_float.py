@@ -5,7 +5,7 @@ wide (both floors' GNSS share added as independent) chained into a "stem", and a
 reading of a thick stem that the drift of its few scans put outside the stem's circle. These
 tests build both on the synthetic drive (edge.fusion.synthetic.drive_by: a Gauss-Markov GNSS
 bias common to every stem seen in one scan) and check that the fix removes them without
-costing a real stem.
+costing a real stem. The last test drives under a GNSS that drifts by metres (single point).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 
 from edge.fusion import FusionConfig, TreeMap
 from edge.fusion.drift import gm_average_factor, gm_cross_factor
-from edge.fusion.synthetic import T0_NS, TrueTree, drive_by, observation
+from edge.fusion.synthetic import T0_NS, TrueTree, drive_by, forest, observation
 
 TAU_S = 10.0
 
@@ -170,3 +170,25 @@ def test_without_drift_the_rim_rule_changes_nothing(arc_drive):
     with_rule = _fuse(no_drift, extra, FusionConfig())
     without = _fuse(no_drift, extra, FusionConfig(shadow_overlap=False))
     assert [t.tree_id for t in with_rule.trees()] == [t.tree_id for t in without.trees()]
+
+
+@pytest.mark.parametrize("scan_hz", [2.0, 10.0])
+def test_a_gnss_drifting_by_metres_gives_one_tree_per_stem(scan_hz: float):
+    """Single-point GNSS under canopy: a bias of 1.2 m per axis correlated over 15 s, so a stem's
+    readings move by over a metre from its track while it is in view (16 s here), by 14 cm from
+    one 10 Hz scan to the next. Every stem must come out as one tree holding its readings. With
+    the old 1 m search radius these eight drives gave 9-14 trees for 9 stems (extra ones in five),
+    holding 52-99 % of the readings; with the tentative gate taking the bias as wholly shared
+    until a tree had told the map its correlation time, at 2 Hz they gave 0-9 trees holding
+    0-79 %."""
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        trees = forest(9, rng, spacing_m=4.0)
+        drive = drive_by(trees, rng, scan_hz=scan_hz, gnss_sigma_m=1.2, gnss_tau_s=15.0)
+        reported = _fuse(drive, {}, FusionConfig()).trees()
+        assert len(reported) == len(trees)
+        readings = sum(len(batch) for batch in drive.batches)
+        assert sum(t.n_obs for t in reported) >= 0.98 * readings
+        # one tree per stem, not two of one and none of another: the DBH tell them apart
+        fused = np.sort([t.dbh_cm for t in reported])
+        np.testing.assert_allclose(fused, np.sort([t.dbh_cm for t in trees]), atol=2.0)

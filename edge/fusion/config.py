@@ -22,8 +22,11 @@ class FusionConfig:
     gate_probability: chi-square probability of the association gate on (east, north, dbh), 3 dof;
         0.9999 gives a squared Mahalanobis distance of 21.1 (stems are tens of cm apart, sigmas a
         few cm: a wide gate costs nothing and rarely splits a tree).
-    search_radius_m: only tracks within this horizontal distance (m) of an observation are gated;
-        also the cell size of the spatial grid.
+    search_radius_m: only tracks within this horizontal distance (m) of an observation are gated
+        (a prefilter: the gate decides). 3 m by default: a GNSS that drifts by metres (single
+        point, under canopy) moves a stem's readings over a metre from its track in a few
+        seconds, and a 1 m radius split such stems into two or three trees; under RTK the gate
+        is far narrower than either radius and nothing changes.
     confirm_hits: observations a tentative track needs to become a confirmed tree. 3 by
         default: a stem seen only briefly (occluded, or at the end of a drive) still counts;
         10 removes the rare RTK-float duplicate (at most 7 observations on simulated drives)
@@ -47,6 +50,11 @@ class FusionConfig:
         about 1 m wide that chains an undergrowth bush's scattered readings into a "stem". A
         confirmed tree keeps the full gate (its readings drift with the GNSS over a pass).
         False: the full gate for every track.
+    gate_tau_prior_s: the GNSS bias's correlation time (s) that gate assumes while no confirmed
+        tree has told the map its own (TreeMap.gnss_bias_tau_s is inf: at the start of a drive).
+        An infinite one would take the whole bias as shared by readings a scan apart, so under a
+        GNSS that drifts by metres (single point: about 14 cm in a tenth of a second) no tentative
+        track was ever confirmed; 10 s (RTK float's) is on the wide side of the gate.
     shadow_overlap: also hide a confirmed track whose centre lies on the rim of the stem of a
         track with more observations, outside it by no more than their random errors and the
         GNSS drift between their scans explain (chi-square 1 dof at ``merge_probability``;
@@ -69,7 +77,7 @@ class FusionConfig:
     """
 
     gate_probability: float = 0.9999
-    search_radius_m: float = 1.0
+    search_radius_m: float = 3.0
     confirm_hits: int = 3
     tentative_window_s: float = 5.0
     merge_probability: float = 0.999
@@ -79,6 +87,7 @@ class FusionConfig:
     dbh_filter: DbhFilterName = "fusion"
     unit_id: str = "local"
     correlated_gate: bool = True
+    gate_tau_prior_s: float = 10.0
     shadow_overlap: bool = True
     heading_correction: bool = True
     scatter_floor: bool = True
@@ -88,7 +97,7 @@ class FusionConfig:
         for name in ("gate_probability", "merge_probability"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ConfigError(f"fusion.{name} = {getattr(self, name)}: must be in (0, 1)")
-        for name in ("search_radius_m", "tentative_window_s"):
+        for name in ("search_radius_m", "tentative_window_s", "gate_tau_prior_s"):
             if not getattr(self, name) > 0.0:
                 raise ConfigError(f"fusion.{name} = {getattr(self, name)}: must be > 0")
         for name in ("merge_max_distance_m", "process_sigma_pos_m", "process_sigma_dbh_cm"):

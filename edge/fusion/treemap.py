@@ -2,7 +2,7 @@
 
 Per batch (one scan's observations):
 1. Gating. For each observation only tracks within ``search_radius_m`` are candidates (a grid hash
-   with that cell size, so the cost does not grow with the number of trees). A pair passes when
+   of ``GRID_CELL_M`` cells, so the cost does not grow with the number of trees). A pair passes when
    the squared Mahalanobis distance on (east, north, dbh) is within the chi-square (3 dof) gate of
    ``gate_probability``. The gate covariance of a confirmed tree is P + Q + R_new + S_new +
    S_track: the systematic parts are treated as independent, which is conservative (a drifting
@@ -70,6 +70,10 @@ from edge.measure.types import StemObservation
 
 log = logging.getLogger(__name__)
 
+#: cell size (m) of the track grid. Merges and shadows look one cell around a track (for
+#: stems that touch or overlap); gating looks ``search_radius_m`` around an observation.
+GRID_CELL_M = 1.0
+
 
 class TreeMap:
     """All tracks of one unit, updated batch by batch with :meth:`update`.
@@ -83,7 +87,7 @@ class TreeMap:
         self.gate_d2 = float(2 * gammaincinv(1.5, self.config.gate_probability))
         self.merge_d2 = float(2 * gammaincinv(1.5, self.config.merge_probability))
         self._tracks: dict[int, Track] = {}
-        self._grid = TrackGrid(self.config.search_radius_m)
+        self._grid = TrackGrid(GRID_CELL_M)
         self.next_id = 1
         self.batches = 0
         self.clock_ns: int | None = None
@@ -116,7 +120,7 @@ class TreeMap:
         self._tracks = {}
         self._tentative = set()
         self._tau_cache = {}
-        self._grid = TrackGrid(self.config.search_radius_m)
+        self._grid = TrackGrid(GRID_CELL_M)
         for track in tracks:
             self._tracks[track.track_id] = track
             self._grid.put(track.track_id, track.x[0], track.x[1])
@@ -182,6 +186,8 @@ class TreeMap:
             tau = math.inf
             if self.config.correlated_gate and gnss_bias_cov_en is not None:
                 tau = self.gnss_bias_tau_s()
+                if not math.isfinite(tau):
+                    tau = self.config.gate_tau_prior_s
             assigned = self._associate(batch, gnss_bias_cov_en, tau)
             for i, obs in enumerate(batch):
                 track_id = assigned.get(i)
@@ -242,39 +248,44 @@ class TreeMap:
         time take the GNSS bias a tentative track shares with the observation off its gate:
         Track.innovation_systematic; a confirmed tree keeps the full, drift-proof gate)."""
         bias = gnss_bias_cov_en if self.config.correlated_gate else None
+        radius = self.config.search_radius_m
         pairs_obs: list[int] = []
         pairs_track: list[int] = []
         for i, obs in enumerate(batch):
-            for track_id in self._grid.near(obs.east_m, obs.north_m):
+            for track_id in self._grid.within(obs.east_m, obs.north_m, radius):
                 pairs_obs.append(i)
                 pairs_track.append(track_id)
         if not pairs_obs:
             return {}
-        tracks = [self._tracks[t] for t in pairs_track]
-        obs_list = [batch[i] for i in pairs_obs]
-        z = np.array([observation_vector(o) for o in obs_list])
-        x = np.array([t.x for t in tracks])
-        cov = np.array(
-            [
+        obs_idx, track_ids = np.asarray(pairs_obs), np.asarray(pairs_track)
+        z = np.array([observation_vector(o) for o in batch])
+        nu = z[obs_idx] - np.array([self._tracks[t].x for t in pairs_track])
+        # the grid's cells reach beyond the radius: drop those pairs before their covariances
+        near = np.hypot(nu[:, 0], nu[:, 1]) <= radius
+        if not near.any():
+            return {}
+        obs_idx, track_ids, nu = obs_idx[near], track_ids[near], nu[near]
+        noise = [filter_noise(o) for o in batch]
+        systematic = [systematic_covariance(o) for o in batch]
+        cov = np.empty((len(obs_idx), 3, 3))
+        for k, (i, track_id) in enumerate(zip(obs_idx.tolist(), track_ids.tolist(), strict=True)):
+            t, o = self._tracks[track_id], batch[i]
+            cov[k] = (
                 t.p_random
                 + t.process_noise(o.t_ns, self.config)
-                + filter_noise(o)
+                + noise[i]
                 + t.innovation_systematic(
-                    systematic_covariance(o),
+                    systematic[i],
                     o.t_ns,
                     bias if t.status is TrackStatus.TENTATIVE else None,
                     gnss_tau_s,
                 )
-                for t, o in zip(tracks, obs_list, strict=True)
-            ]
-        )
-        nu = z - x
-        horiz = np.hypot(nu[:, 0], nu[:, 1])
+            )
         d2 = np.einsum("ki,ki->k", nu, np.linalg.solve(cov, nu[:, :, None])[:, :, 0])
-        ok = (d2 <= self.gate_d2) & (horiz <= self.config.search_radius_m)
+        ok = d2 <= self.gate_d2
         if not ok.any():
             return {}
-        return assign(np.asarray(pairs_obs)[ok], np.asarray(pairs_track)[ok], d2[ok])
+        return assign(obs_idx[ok], track_ids[ok], d2[ok])
 
     def _consistent(self, a: Track, b: Track) -> bool:
         """Two tracks, at least one confirmed, are one tree: their stem circles overlap (two real
