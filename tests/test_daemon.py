@@ -315,7 +315,12 @@ def test_watchdog_pings_stop_while_the_pipeline_is_stuck(tmp_path, monkeypatch, 
     try:
         with caplog.at_level(logging.INFO):
             thread.start()
-            collect(1.0)
+            # the first ping comes once the daemon has started (seconds on a loaded box)
+            started_by = time.monotonic() + 20.0
+            while time.monotonic() < started_by and ("WATCHDOG=1" not in
+                                                     (text for _, text in received)):
+                collect(0.1)
+            collect(0.3)
             pipeline = daemon.worker.pipeline
 
             def stuck(msg):
