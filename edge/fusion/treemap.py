@@ -249,17 +249,13 @@ class TreeMap:
         Track.innovation_systematic; a confirmed tree keeps the full, drift-proof gate)."""
         bias = gnss_bias_cov_en if self.config.correlated_gate else None
         radius = self.config.search_radius_m
-        pairs_obs: list[int] = []
-        pairs_track: list[int] = []
-        for i, obs in enumerate(batch):
-            for track_id in self._grid.within(obs.east_m, obs.north_m, radius):
-                pairs_obs.append(i)
-                pairs_track.append(track_id)
-        if not pairs_obs:
+        pairs = [(i, track_id) for i, obs in enumerate(batch)
+                 for track_id in self._grid.within(obs.east_m, obs.north_m, radius)]
+        if not pairs:
             return {}
-        obs_idx, track_ids = np.asarray(pairs_obs), np.asarray(pairs_track)
+        obs_idx, track_ids = np.array(pairs, dtype=np.int64).T
         z = np.array([observation_vector(o) for o in batch])
-        nu = z[obs_idx] - np.array([self._tracks[t].x for t in pairs_track])
+        nu = z[obs_idx] - np.array([self._tracks[t].x for _, t in pairs])
         # the grid's cells reach beyond the radius: drop those pairs before their covariances
         near = np.hypot(nu[:, 0], nu[:, 1]) <= radius
         if not near.any():
@@ -270,17 +266,9 @@ class TreeMap:
         cov = np.empty((len(obs_idx), 3, 3))
         for k, (i, track_id) in enumerate(zip(obs_idx.tolist(), track_ids.tolist(), strict=True)):
             t, o = self._tracks[track_id], batch[i]
-            cov[k] = (
-                t.p_random
-                + t.process_noise(o.t_ns, self.config)
-                + noise[i]
-                + t.innovation_systematic(
-                    systematic[i],
-                    o.t_ns,
-                    bias if t.status is TrackStatus.TENTATIVE else None,
-                    gnss_tau_s,
-                )
-            )
+            shared = bias if t.status is TrackStatus.TENTATIVE else None
+            cov[k] = (t.p_random + t.process_noise(o.t_ns, self.config) + noise[i]
+                      + t.innovation_systematic(systematic[i], o.t_ns, shared, gnss_tau_s))
         d2 = np.einsum("ki,ki->k", nu, np.linalg.solve(cov, nu[:, :, None])[:, :, 0])
         ok = d2 <= self.gate_d2
         if not ok.any():
