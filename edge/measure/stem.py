@@ -125,8 +125,7 @@ def measure_stem(
     init, n_hidden = None, 0
     while True:
         # edge samples (a footprint clipping a ring's silhouette) lie off the surface, outward:
-        # the circle fits take their expected offset, its spread added to their radial sigma
-        # and their silhouette side as a group of common errors (edge_samples)
+        # the fits take their offsets, sigmas and silhouette sides' common errors (edge_samples)
         off_all, ext_all, grp_all = edge_samples(
             xy_all, sxy_all, rings, own, exit_width_m=cfg.beam_exit_width_m,
             divergence_rad=cfg.beam_divergence_rad, widening=cfg.footprint_widening)
@@ -138,10 +137,12 @@ def measure_stem(
         except MeasureError as exc:
             return Rejection("fit_failed", str(exc))
         tol = cfg.inlier_sigmas * max(fit.residual_rms_m, fit.nominal_rms_m)
+        if init is not None:  # the refit without the hidden points
+            break
         # no echo comes from an opaque stem's far side: points there are clutter (foliage
         # around the stem, a neighbour behind it), left out and the fit redone from this one
         hidden = own & behind_circle(fit, xy_all, xyz[:, 2], sxy_all, tol)
-        if init is not None or not hidden.any():
+        if not hidden.any():
             break
         n_hidden = int(np.count_nonzero(hidden))
         own &= ~hidden
