@@ -106,15 +106,26 @@ def test_fully_correlated_floor_is_the_squared_mean_sigma():
     np.testing.assert_allclose(root @ root, a, atol=1e-12)
 
 
+def _strip_road(rng: np.random.Generator, n: int) -> list[TrueTree]:
+    """n trees 4 m apart (+-1 m) along a strip road east, up to 3 m off its axis, DBH 10-60 cm."""
+    return [TrueTree(i + 1, 4.0 * i + rng.uniform(-1.0, 1.0), rng.uniform(-3.0, 3.0),
+                     rng.uniform(10.0, 60.0)) for i in range(n)]
+
+
+def _fused(drive, configs: dict) -> dict:
+    """key -> a TreeMap with that FusionConfig, fed the whole drive with its bias covariances."""
+    maps = {key: TreeMap(config) for key, config in configs.items()}
+    for treemap in maps.values():
+        for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
+            treemap.update(batch, cov)
+    return maps
+
+
 @pytest.fixture(scope="module")
 def float_drive():
     """150 trees along a 600 m strip road, RTK-float-like drift (15 cm, tau 10 s)."""
     rng = np.random.default_rng(20261214)
-    trees = [
-        TrueTree(i + 1, 4.0 * i + rng.uniform(-1.0, 1.0), rng.uniform(-3.0, 3.0),
-                 rng.uniform(10.0, 60.0))
-        for i in range(150)
-    ]
+    trees = _strip_road(rng, 150)
     drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S)
     with_drift = TreeMap(FusionConfig())
     full_floor = TreeMap(FusionConfig())
@@ -150,6 +161,38 @@ def test_the_map_reads_the_drift_time_from_its_trees(float_drive):
     assert full_floor.gnss_bias_tau_s() == math.inf  # no bias covariance given: none read
 
 
+def test_a_receiver_that_tells_its_sigma_is_trusted(float_drive):
+    """The drift check never overrules a receiver whose sigma is right (it did not on any of
+    the simulator's 25 drives either), though the trees do show the bias's size."""
+    _, with_drift, _ = float_drive
+    assert with_drift.drift_checked == 0
+    assert 0.5 * 0.15**2 <= with_drift.shown_bias_var() <= 2.0 * 0.15**2
+
+
+def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_trees():
+    """The bias drifts by 15 cm over 10 s, the receiver says 1.1 cm (RTK fixed). Without the
+    drift check a stem's readings leave its tree's gate as the bias drifts: 41-53 of 60 stems
+    came out twice or more over seeds 1-3, and 12-18 % of the 95 % ellipses held their stem.
+    With it the map reads a bias of 11-13 cm from its trees and fuses the readings with that:
+    1-2 stems twice, ellipses 0.77-0.95 (seed 2 here: 2 and 0.90)."""
+    rng = np.random.default_rng(2)
+    trees = _strip_road(rng, 60)
+    drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
+                     reported_gnss_sigma_m=0.011)
+    maps = _fused(drive, {on: FusionConfig(drift_check=on) for on in (True, False)})
+    checked, trusted = maps[True], maps[False]
+    coverage, matched = _position_coverage(checked, trees)
+    assert matched == len(trees)
+    assert len(checked.trees()) - matched <= 3
+    assert coverage >= 0.8, coverage
+    assert 0.08**2 <= checked.shown_bias_var() <= 0.25**2
+    assert checked.drift_checked > 0.8 * len(drive.batches)
+    coverage, matched = _position_coverage(trusted, trees)
+    assert len(trusted.trees()) - matched >= 20
+    assert coverage < 0.4, coverage
+    assert trusted.drift_checked == 0
+
+
 def test_drift_model_gives_honest_position_coverage_where_the_full_floor_is_too_wide(float_drive):
     trees, with_drift, full_floor = float_drive
     honest, _ = _position_coverage(with_drift, trees)
@@ -176,19 +219,14 @@ def test_a_track_restored_without_drift_moments_keeps_the_full_floor(float_drive
 def test_a_receiver_that_claims_too_small_a_sigma_is_caught_by_the_readings_spread():
     """The drift is 15 cm but the receiver says 5 cm: the readings of a tree spread more than
     that sigma lets the bias drift, and the position floor takes that spread in. Without it the
-    95 % ellipses cover about a third of the trees."""
+    95 % ellipses cover about a third of the trees. (The map's drift check, which reads the
+    bias's size from all its trees, is off here: this is the floor alone.)"""
     rng = np.random.default_rng(20261215)
-    trees = [
-        TrueTree(i + 1, 4.0 * i + rng.uniform(-1.0, 1.0), rng.uniform(-3.0, 3.0),
-                 rng.uniform(10.0, 60.0))
-        for i in range(150)
-    ]
+    trees = _strip_road(rng, 150)
     drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
                      reported_gnss_sigma_m=0.05)
-    maps = {on: TreeMap(FusionConfig(position_scatter_floor=on)) for on in (True, False)}
-    for treemap in maps.values():
-        for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
-            treemap.update(batch, cov)
+    maps = _fused(drive, {on: FusionConfig(position_scatter_floor=on, drift_check=False)
+                          for on in (True, False)})
     floored, _ = _position_coverage(maps[True], trees)
     plain, _ = _position_coverage(maps[False], trees)
     assert plain < 0.5, plain

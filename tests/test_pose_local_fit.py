@@ -61,6 +61,30 @@ def test_the_fit_places_half_a_second_of_sweeps_better_than_the_fixes():
     assert float(np.median(predicted)) < 0.01
 
 
+def test_the_epoch_sigma_is_the_fixes_white_noise_whatever_the_motion():
+    """The fixes' epoch-to-epoch sigma reads the white part of the error (3 cm under RTK
+    float) from second differences, which the vehicle's smooth motion does not reach; a braking
+    stop, which a quadratic over 2 s does not follow, raises the fit's scatter, not it."""
+    epoch = []
+    for seed in range(4):
+        t, _, fixes = _float_track(seed)
+        for end in range(30, len(t), 10):
+            fit = fit_track(t, fixes, int(t[end]), span_s=2.0)
+            assert fit is not None
+            epoch.append(fit.epoch_sigma_m)
+    assert 0.025 < float(np.median(epoch)) < 0.035
+    # an RTK-fixed track (6 mm white) braking from 2 m/s to a stop in 0.5 s inside the span
+    rng = np.random.default_rng(5)
+    t_s = np.arange(20) / RATE_HZ
+    east = np.where(t_s < 1.0, 2.0 * t_s, 2.0 + 2.0 * (t_s - 1.0) - 2.0 * (t_s - 1.0) ** 2)
+    east = np.where(t_s > 1.5, east[t_s <= 1.5][-1], east)
+    fixes = np.stack([east, np.zeros_like(east)], axis=1) + rng.normal(0.0, 0.006, (20, 2))
+    t = T0_NS + (t_s * 1e9).astype(np.int64)
+    fit = fit_track(t, fixes, int(t[-1]), span_s=2.0)
+    assert fit is not None
+    assert fit.epoch_sigma_m < 0.012 < fit.sigma_m
+
+
 def test_the_fit_reads_only_the_fixes_up_to_its_end():
     t, _, fixes = _float_track(1, seconds=10.0)
     end = int(t[60])
@@ -73,13 +97,15 @@ def test_the_fit_reads_only_the_fixes_up_to_its_end():
 
 @pytest.fixture(scope="module")
 def drives(tmp_path_factory):
-    """The same 4 s LiDAR drive under RTK float and under a single fix."""
+    """The same 4 s LiDAR drive under RTK float, under a single fix, and under RTK float from
+    a receiver that says RTK fixed (GGA quality 4 and GST's 1.1 cm)."""
     out = {}
-    for mode in ("rtk-float", "single"):
-        d = tmp_path_factory.mktemp(mode)
+    for name, mode, claims in (("rtk-float", "rtk-float", None), ("single", "single", None),
+                               ("claims-fixed", "rtk-float", "rtk-fixed")):
+        d = tmp_path_factory.mktemp(name)
         simulate(d, SimConfig(seed=31, seconds=4.0, camera=False, gnss_mode=mode,
-                              progress=False))
-        out[mode] = d / "recording.mcap"
+                              gnss_claims=claims, progress=False))
+        out[name] = d / "recording.mcap"
     return out
 
 
@@ -114,3 +140,15 @@ def test_float_sweeps_are_merged_through_the_fit_and_a_single_fix_is_not(drives)
                       for o in apart.observations]) < jitter_var
     single = _replay(drives["single"])
     assert single.lidar.counters["windows"] == single.lidar.counters["scans"]
+
+
+def test_fixes_that_jitter_more_than_their_fix_claims_are_merged_as_float(drives):
+    """The receiver says RTK fixed (1.1 cm) while its fixes jitter by 3 cm from one epoch to
+    the next: merged as they are they would blur a stem by the jitter, so the sweeps are merged
+    through the track fit as under float (as many such windows as on the honest float drive;
+    before the fit has its fixes, the first second, they are merged as they are)."""
+    claimed = _replay(drives["claims-fixed"]).lidar.counters
+    honest = _replay(drives["rtk-float"]).lidar.counters
+    assert claimed["scans_fix_jitter_over_sigma"] > 0
+    assert claimed["windows_track_fit"] == honest["windows_track_fit"] > 0
+    assert honest["scans_fix_jitter_over_sigma"] == 0  # its sigma tells: the float branch

@@ -17,11 +17,12 @@ from edge.sim.trajectory import Trajectory
 LEVER = np.array([-0.30, 0.10, 1.60])
 
 
-def _sim(mode: str, seconds: float, seed: int = 5, lane: int = 0) -> GnssSimulator:
+def _sim(mode: str, seconds: float, seed: int = 5, lane: int = 0,
+         claims: str | None = None) -> GnssSimulator:
     scene = make_scene(seed)
     traj = Trajectory(scene, lane, seconds, generator(seed, "trajectory", lane))
     return GnssSimulator(traj, scene.origin_llh, LEVER, DEFAULT_START_NS, seconds,
-                         generator(seed, "gnss", lane), mode=mode)
+                         generator(seed, "gnss", lane), mode=mode, claims=claims)
 
 
 def _parse_all(msgs):
@@ -53,6 +54,19 @@ def test_gst_sigmas_match_the_realised_error_over_ten_minutes(mode):
     z = err / sigma
     ratio = np.sqrt(np.mean(z**2))  # pooled over east, north and up
     assert 0.8 <= ratio <= 1.2, f"{mode}: realised/GST = {ratio:.3f}"
+
+
+def test_a_receiver_can_claim_a_better_fix_than_its_errors():
+    """--gnss rtk-float --gnss-claims rtk-fixed: the errors are float's (the same draw as the
+    honest float receiver's), the sentences say fixed: GGA quality 4 and GST's 1.1 cm."""
+    honest, claiming = _sim("rtk-float", 60.0), _sim("rtk-float", 60.0, claims="rtk-fixed")
+    np.testing.assert_array_equal(claiming.truth.error_enu, honest.truth.error_enu)
+    parsed = _parse_all(claiming.sentences(0, 60 * 10**9))
+    assert {p.quality for p in parsed if p.msgID == "GGA"} == {GNSS_MODES["rtk-fixed"].quality}
+    gst = np.array([[p.stdLong, p.stdLat] for p in parsed if p.msgID == "GST"])
+    np.testing.assert_allclose(gst, np.tile(GNSS_MODES["rtk-fixed"].sigma_m[:2], (len(gst), 1)),
+                               atol=1e-3)
+    assert np.std(claiming.truth.error_enu[:, 0]) > 5 * GNSS_MODES["rtk-fixed"].sigma_m[0]
 
 
 def test_every_sentence_type_parses_and_heading_speed_are_consistent():

@@ -44,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "every unit of one plot the same value)")
     p.add_argument("--gnss", choices=sorted(GNSS_MODES), default="rtk-fixed",
                    help="GNSS fix type and error model (default rtk-fixed)")
+    p.add_argument("--gnss-claims", choices=sorted(GNSS_MODES), metavar="MODE",
+                   help="the fix type the NMEA states (GGA quality, GST sigma) where it is not "
+                        "--gnss's: e.g. --gnss rtk-float --gnss-claims rtk-fixed, a receiver "
+                        "that says fixed while it drifts (default: --gnss)")
     p.add_argument("--camera", type=_on_off, default=True, metavar="on|off",
                    help="render camera frames (default on)")
     p.add_argument("--fps", type=float, default=10.0, help="camera frame rate (default 10)")
@@ -100,6 +104,7 @@ def run(args: argparse.Namespace) -> int:
         lane=args.lane,
         n_lanes=args.lanes,
         gnss_mode=args.gnss,
+        gnss_claims=args.gnss_claims,
         camera=args.camera,
         fps=args.fps,
         labels=args.labels,

@@ -54,7 +54,8 @@ class FusionConfig:
         tree has told the map its own (TreeMap.gnss_bias_tau_s is inf: at the start of a drive).
         An infinite one would take the whole bias as shared by readings a scan apart, so under a
         GNSS that drifts by metres (single point: about 14 cm in a tenth of a second) no tentative
-        track was ever confirmed; 10 s (RTK float's) is on the wide side of the gate.
+        track was ever confirmed; 10 s (RTK float's) is on the wide side of the gate. The drift
+        check below reads the bias's size at this correlation time too.
     shadow_overlap: also hide a confirmed track whose centre lies on the rim of the stem of a
         track with more observations, outside it by no more than their random errors and the
         GNSS drift between their scans explain (chi-square 1 dof at ``merge_probability``;
@@ -74,6 +75,11 @@ class FusionConfig:
         least its readings' spread beyond their random noise and what the GNSS bias can drift
         over their times (edge.fusion.track.Track.reported_floor): a spread the receiver's
         sigma cannot explain says that sigma is too small. Gating is left as it is.
+    drift_check: where the trees seen lately scatter as a GNSS bias over
+        edge.fusion.drift.UNDERSTATED_FACTOR times the receiver's sigma would (a receiver that
+        says RTK fixed while it drifts by decimetres), fuse the readings with the bias the trees
+        show instead (TreeMap.shown_bias_var): the gates widen and the floors take it in, so a
+        stem's drifting readings stay one tree. False: the receiver's sigma is trusted.
     """
 
     gate_probability: float = 0.9999
@@ -92,6 +98,7 @@ class FusionConfig:
     heading_correction: bool = True
     scatter_floor: bool = True
     position_scatter_floor: bool = True
+    drift_check: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

@@ -39,6 +39,13 @@ TAU_GRID_S = np.geomspace(0.25, 1.0e5, 160)
 _COARSE = np.unique(np.append(np.arange(0, TAU_GRID_S.size, 13), TAU_GRID_S.size - 1))
 #: a tree informs tau only with at least this many observations
 MIN_OBS_FOR_TAU = 10
+#: the drift check (:func:`shown_bias_var`): the GNSS-bias sigma the trees must show, in
+#: multiples of the receiver's, before the map takes their word over the receiver's (on our
+#: drives, whose receiver tells the truth, they showed at most 2.0x)
+UNDERSTATED_FACTOR = 3.0
+#: ... the trees it needs, and the least share 1 - K of the bias a tree's times let drift
+MIN_TREES_FOR_DRIFT = 5
+MIN_DRIFT_SHARE = 0.05
 
 
 def gm_average_factor(
@@ -205,6 +212,21 @@ class DriftMoments:
         c, excess = self._bias_and_excess()
         return max(0.0, excess - c * (1.0 - k))
 
+    def drift_variance(self, t_ns: np.ndarray, tau_s: float,
+                       counts: np.ndarray | None = None) -> float | None:
+        """The per-axis variance (m^2) of a GNSS bias of correlation time ``tau_s`` (s, finite)
+        that makes these observations scatter as they do beyond their random noise and all
+        their other systematic parts (those taken as varying from reading to reading: the low
+        side): (excess - other) / (1 - K(tau)), whatever the receiver's sigma says. None below
+        MIN_OBS_FOR_TAU observations, or where 1 - K < MIN_DRIFT_SHARE (times too close
+        together to show the drift). ``t_ns``, ``counts``: as for :meth:`tau_s`."""
+        if self.n < MIN_OBS_FOR_TAU:
+            return None
+        share = 1.0 - float(gm_average_factor(t_ns, tau_s, counts))
+        if share < MIN_DRIFT_SHARE:
+            return None
+        return max(0.0, self._bias_and_excess()[1] - self.sum_other / self.n) / share
+
     def _bias_and_excess(self) -> tuple[float, float]:
         """(c, the scatter beyond the random noise, scatter - r (1 - 1/n)), per axis, m^2."""
         c = float(np.trace(self.mean_c)) / 2.0
@@ -263,6 +285,14 @@ class DriftMoments:
         dd = np.array([[a[5], a[6]], [a[6], a[7]]])
         c = np.array([[a[9], a[10]], [a[10], a[11]]])
         return cls(a[0:2].copy(), int(a[2]), a[3:5].copy(), dd, float(a[8]), c, float(a[12]))
+
+
+def shown_bias_var(variances: Sequence[float | None]) -> float | None:
+    """The GNSS-bias variance per axis (m^2) a map's trees show: the median of their
+    :meth:`DriftMoments.drift_variance` (None entries: trees that do not tell), None with fewer
+    than MIN_TREES_FOR_DRIFT that tell."""
+    told = [v for v in variances if v is not None]
+    return float(np.median(np.array(told))) if len(told) >= MIN_TREES_FOR_DRIFT else None
 
 
 def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray, np.ndarray | None]]) -> float:

@@ -28,6 +28,8 @@ Per batch (one scan's observations):
 7. Output: the GNSS bias drifts (edge.fusion.drift): given each batch's GNSS-bias covariance,
    the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
    and each tree's floor keeps only the share of the bias its observation times do not average.
+   Where the trees show a bias far larger than that covariance (``drift_check``,
+   edge.fusion.drift_check), a batch is fused with theirs: in the gates and floors alike.
 8. Output: given each batch's antenna position, a heading bias read from the trees' readings
    is taken off them where the rig's heading sigma does not cover it (edge.fusion.heading_check).
 
@@ -47,7 +49,7 @@ from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p
 
 from edge.fusion.assignment import assign
 from edge.fusion.config import FusionConfig
-from edge.fusion.drift import map_tau_s
+from edge.fusion.drift_check import RECENT_NS, DriftStats, as_shown
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
@@ -101,8 +103,10 @@ class TreeMap:
         self._dirty: set[int] = set()
         self._removed: set[int] = set()
         self._tentative: set[int] = set()
-        #: track id -> (n_obs, its own tau, informative): derived from the track, never stored
-        self._tau_cache: dict[int, tuple[int, float, bool]] = {}
+        #: what the trees say of the GNSS bias, cached per track (never stored)
+        self._drift = DriftStats(self.config.gate_tau_prior_s)
+        #: batches fused with the GNSS bias the trees show (``config.drift_check``)
+        self.drift_checked = 0
         self.overlap_d2 = float(2 * gammaincinv(0.5, self.config.merge_probability))
 
     # -- state access (used by the store) -------------------------------------------------------
@@ -117,10 +121,8 @@ class TreeMap:
     def restore(self, tracks: Iterable[Track], *, next_id: int, batches: int,
                 clock_ns: int | None, heading_applied: float = 0.0) -> None:
         """Replace the state with stored tracks and counters."""
-        self._tracks = {}
-        self._tentative = set()
-        self._tau_cache = {}
-        self._grid = TrackGrid(GRID_CELL_M)
+        self._tracks, self._tentative, self._grid = {}, set(), TrackGrid(GRID_CELL_M)
+        self._drift.clear()
         for track in tracks:
             self._tracks[track.track_id] = track
             self._grid.put(track.track_id, track.x[0], track.x[1])
@@ -164,6 +166,10 @@ class TreeMap:
             if not np.isfinite(gnss_bias_cov_en).all():
                 self.skipped["non_finite_gnss_bias"] += 1
                 gnss_bias_cov_en = None
+            elif self.config.drift_check:
+                observations, gnss_bias_cov_en, shown = as_shown(
+                    observations, gnss_bias_cov_en, self.shown_bias_var())
+                self.drift_checked += shown
         touched: set[int] = set()
         # the trees a changed correction moved: their duplicates (split while the readings were
         # fused with another correction) can be merged now
@@ -318,7 +324,7 @@ class TreeMap:
 
     def _remove(self, track_id: int) -> None:
         del self._tracks[track_id]
-        self._tau_cache.pop(track_id, None)
+        self._drift.forget(track_id)
         self._tentative.discard(track_id)
         self._grid.remove(track_id)
         self._removed.add(track_id)
@@ -327,31 +333,29 @@ class TreeMap:
     def _drop_expired(self) -> None:
         if self.clock_ns is None:
             return
-        expired = [
-            i
-            for i in sorted(self._tentative)
-            if self._tracks[i].expired(self.clock_ns, self.config)
-        ]
-        for track_id in expired:
+        for track_id in [i for i in sorted(self._tentative)
+                         if self._tracks[i].expired(self.clock_ns, self.config)]:
             self._remove(track_id)
 
     # -- output ---------------------------------------------------------------------------------
+    def _drift_tracks(self, since_ns: int | None = None) -> list[Track]:
+        """The confirmed tracks with drift moments (seen since ``since_ns``), in id order."""
+        return [t for i in sorted(self._tracks) if (t := self._tracks[i]).drift is not None
+                and t.status is TrackStatus.CONFIRMED
+                and (since_ns is None or t.last_seen_ns >= since_ns)]
+
     def gnss_bias_tau_s(self) -> float:
         """The GNSS bias's correlation time (s) read from the confirmed trees' scatter
         (:func:`edge.fusion.drift.map_tau_s`); inf when no tree tells (then K = 1)."""
-        taus = []
-        for track_id in sorted(self._tracks):
-            t = self._tracks[track_id]
-            if t.status is not TrackStatus.CONFIRMED or t.drift is None:
-                continue
-            cached = self._tau_cache.get(track_id)
-            if cached is None or cached[0] != t.n_obs:
-                tau = map_tau_s([(t.drift, t.history.t_ns, t.history.counts)])
-                cached = (t.n_obs, tau, t.drift.informative())
-                self._tau_cache[track_id] = cached
-            if cached[2]:
-                taus.append(cached[1])
-        return float(np.median(np.array(taus))) if taus else math.inf
+        return self._drift.tau_s(self._drift_tracks())
+
+    def shown_bias_var(self) -> float | None:
+        """The per-axis GNSS-bias variance (m^2) that the confirmed trees seen in the last
+        minute show, at ``config.gate_tau_prior_s`` (edge.fusion.drift_check); None where too
+        few tell."""
+        if self.clock_ns is None:
+            return None
+        return self._drift.bias_var(self._drift_tracks(self.clock_ns - RECENT_NS))
 
     def shadowed(self) -> list[int]:
         """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed

@@ -14,7 +14,10 @@ and :meth:`ReportBuilder.build` turns it, with the tree map, into one JSON-ready
   readings that disagree beyond their sigmas, e.g. stems in tall undergrowth), and
   ``trees_position_floor_from_scatter`` those whose position floor is (``[fusion]
   position_scatter_floor``: readings spread beyond their noise and the GNSS drift, e.g. a
-  receiver that claims a smaller sigma than it delivers);
+  receiver that claims a smaller sigma than it delivers); ``batches_gnss_bias_from_trees``: the
+  batches fused with the GNSS bias the trees show instead of the receiver's (``[fusion]
+  drift_check``: they showed over 3x its sigma), and ``gnss_bias_sigma_from_trees_m`` that bias's
+  1-sigma per axis (m) as the trees seen in the last minute show it (null where too few tell);
 - ``timings_s``: total seconds per named stage and calls;
 - ``temporal_filters``: :func:`edge.fusion.temporal.compare_filters` over the confirmed trees
   (with truth where a truth DBH per tree id is given).
@@ -128,6 +131,8 @@ class ReportBuilder:
                 "tree_position_sigma_m_rms": _rms_array(tree_pos),
                 "trees_dbh_floor_from_scatter": int(from_scatter),
                 "trees_position_floor_from_scatter": int(pos_from_scatter),
+                "batches_gnss_bias_from_trees": int(treemap.drift_checked),
+                "gnss_bias_sigma_from_trees_m": _sqrt_or_none(treemap.shown_bias_var()),
             },
             "timings_s": {
                 k: {"total": self._seconds[k], "calls": self._calls[k]}
@@ -142,6 +147,10 @@ class ReportBuilder:
         if extra:
             report |= dict(extra)
         return _jsonable(report)
+
+
+def _sqrt_or_none(value: float | None) -> float | None:
+    return None if value is None else math.sqrt(value)
 
 
 def _rms_array(values: np.ndarray) -> float | None:

@@ -37,8 +37,10 @@ class LidarConfig:
 
     ``window_scans`` sweeps are merged into one window as they are while the GNSS horizontal
     sigma is at most ``merge_max_pose_sigma_m``: an RTK-fixed pose moves by millimetres between
-    sweeps. An RTK-float or single fix jitters by centimetres within half a second, which would
-    blur a stem merged from several sweeps. Such sweeps are merged after their relative offsets
+    sweeps (unless the fixes jitter from epoch to epoch by over twice that sigma, TrackFit's
+    ``epoch_sigma_m``: a receiver that claims a fix it does not have is taken as float). An
+    RTK-float or single fix jitters by centimetres within half a second, which would blur a
+    stem merged from several sweeps. Such sweeps are merged after their relative offsets
     are taken from a quadratic fit of the last ``track_fit_span_s`` of antenna fixes
     (edge.pose.local_fit) instead of the raw fixes, where that fit places them relative to each
     other to within ``merge_max_relative_sigma_m`` (its own 1-sigma under the fixes' scatter
@@ -221,9 +223,13 @@ class LidarIntake:
         window it may close (``window_scans`` scans back from it, one scan period apart) well
         enough relative to each other."""
         cfg = self.config
-        if pose_sigma_m <= cfg.merge_max_pose_sigma_m:
-            return True, None
         fit = self._track_fit(t_last_ns)
+        if pose_sigma_m <= cfg.merge_max_pose_sigma_m:
+            # unless the fixes jitter from epoch to epoch by more than twice their sigma (a
+            # receiver that says RTK fixed while it wanders as float): then as for float
+            if fit is None or fit.epoch_sigma_m <= 2.0 * pose_sigma_m:
+                return True, None
+            self.counters["scans_fix_jitter_over_sigma"] += 1
         if fit is None:
             return False, None
         period = 2 * (t_last_ns - t_mid_ns)

@@ -23,12 +23,16 @@ class TrackFit:
     """East/north as a polynomial of degree ``degree`` in t - ``t_ref_ns`` (s), fitted by least
     squares to fixes up to ``t_ref_ns``. ``unit_cov`` is (A^T A)^-1 of the design matrix and
     ``sigma_m`` the fixes' 1-sigma scatter about the fit per axis (m), so the fitted track's
-    covariance under white fix noise is sigma_m^2 unit_cov."""
+    covariance under white fix noise is sigma_m^2 unit_cov. ``epoch_sigma_m``: the fixes' own
+    epoch-to-epoch 1-sigma per axis (m), read from their second differences (robust: the median;
+    the vehicle's motion, smooth over a tenth of a second, drops out of them, where the fit's
+    scatter also holds what a quadratic misses of a stop or a turn)."""
 
     t_ref_ns: int
     coef: np.ndarray  # (degree + 1, 2), highest power first
     unit_cov: np.ndarray  # (degree + 1, degree + 1)
     sigma_m: float
+    epoch_sigma_m: float = 0.0
 
     def _design(self, t_ns: np.ndarray) -> np.ndarray:
         s = (np.asarray(t_ns, np.int64) - self.t_ref_ns).astype(float) * 1e-9
@@ -65,4 +69,8 @@ def fit_track(t_ns: np.ndarray, en_m: np.ndarray, t_end_ns: int, span_s: float,
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
     resid = y - a @ coef
     sigma = float(np.sqrt(np.sum(resid**2) / (2 * (n - degree - 1))))
-    return TrackFit(int(t_end_ns), coef, np.linalg.inv(a.T @ a), sigma)
+    # white noise of sigma s gives second differences of sigma s sqrt(6) (epochs about evenly
+    # spaced); the median of |N(0, 1)| is 0.6745
+    second = y[2:] - 2.0 * y[1:-1] + y[:-2]
+    epoch_sigma = float(np.median(np.abs(second)) / (0.6745 * np.sqrt(6.0)))
+    return TrackFit(int(t_end_ns), coef, np.linalg.inv(a.T @ a), sigma, epoch_sigma)

@@ -122,14 +122,20 @@ class GnssSimulator:
         rng: np.random.Generator,
         *,
         mode: str = "rtk-fixed",
+        claims: str | None = None,
         rate_hz: float = 10.0,
         heading_sigma_deg: float = 0.2,
         heading_bias_deg: float | None = None,
         talker: str = "GN",
     ) -> None:
-        if mode not in GNSS_MODES:
-            raise ValueError(f"unknown GNSS mode {mode!r}; known: {', '.join(GNSS_MODES)}")
+        for name in (mode, claims or mode):
+            if name not in GNSS_MODES:
+                raise ValueError(f"unknown GNSS mode {name!r}; known: {', '.join(GNSS_MODES)}")
         self.mode = GNSS_MODES[mode]
+        #: what the sentences say (GGA quality, satellites, HDOP, GST sigma, mode indicator):
+        #: ``claims``, where given, instead of the mode whose errors are drawn (a receiver that
+        #: says RTK fixed while it drifts as float)
+        self.claims = GNSS_MODES[claims or mode]
         self.origin = origin_llh
         self.talker = talker
         self.start_ns = int(start_ns)
@@ -176,7 +182,7 @@ class GnssSimulator:
     def bodies(self, i: int, talker: str | None = None) -> list[str]:
         """The sentence bodies (between $ and *) of epoch i: GGA, RMC, GST, HDT, VTG."""
         tk = talker or self.talker
-        m = self.mode
+        m = self.claims
         t_ns = int(self.truth.t_ns[i])
         tf = _time_field(t_ns)
         la, ns = _lat_field(float(self._lat[i]))

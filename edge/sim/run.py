@@ -69,6 +69,7 @@ class SimConfig:
     mixed_pixels: bool = True
     return_mode: Literal["strongest", "last", "dual"] = "strongest"
     heading_bias_deg: float | None = None
+    gnss_claims: GnssModeName | None = None  # the fix type the NMEA states (None: gnss_mode)
     stops: bool = True
     dbh_mean_cm: float = 28.0
     dbh_sd_cm: float = 12.0
@@ -109,8 +110,9 @@ def _validate(cfg: SimConfig) -> None:
         raise InputError(
             f"--lane {cfg.lane} does not exist: the plot has lanes 0..{cfg.n_lanes - 1}"
         )
-    if cfg.gnss_mode not in GNSS_MODES:
-        raise InputError(f"--gnss {cfg.gnss_mode!r} unknown; use one of {', '.join(GNSS_MODES)}")
+    for flag, name in (("--gnss", cfg.gnss_mode), ("--gnss-claims", cfg.gnss_claims)):
+        if name is not None and name not in GNSS_MODES:
+            raise InputError(f"{flag} {name!r} unknown; use one of {', '.join(GNSS_MODES)}")
     if cfg.return_mode not in ("strongest", "last", "dual"):
         raise InputError(f"return mode {cfg.return_mode!r} unknown; use strongest, last or dual")
     if not 300.0 <= cfg.rpm <= 1200.0:
@@ -148,7 +150,7 @@ class _Sensors:
             lever = np.asarray(rig.gnss.xyz if rig.gnss else (0.0, 0.0, 1.5))
             self.gnss = GnssSimulator(
                 traj, scene.origin_llh, lever, cfg.start_ns, cfg.seconds,
-                generator(s, "gnss", lane), mode=cfg.gnss_mode,
+                generator(s, "gnss", lane), mode=cfg.gnss_mode, claims=cfg.gnss_claims,
                 heading_sigma_deg=rig.gnss.heading_sigma_deg if rig.gnss else 0.2,
                 heading_bias_deg=cfg.heading_bias_deg,
             )
@@ -250,6 +252,7 @@ def simulate(out_dir: str | Path, config: SimConfig | None = None) -> SimResult:
         "seconds": f"{cfg.seconds:g}",
         "trees": str(cfg.n_trees),
         "gnss_mode": cfg.gnss_mode,
+        "gnss_claims": cfg.gnss_claims or cfg.gnss_mode,
         "start_utc": dt.datetime.fromtimestamp(cfg.start_ns / 1e9, tz=dt.UTC).isoformat(),
     }
     rec_path = out / "recording.mcap"

@@ -1,0 +1,81 @@
+"""What a map's confirmed trees say about the GNSS bias, and the drift check that acts on it.
+
+The trees tell two things (edge.fusion.drift): the bias's correlation time
+(:meth:`DriftStats.tau_s`, read with the receiver's sigma) and, whatever that sigma says, the
+bias's size that makes their readings scatter as they do (:meth:`DriftStats.bias_var`, at an
+assumed correlation time: a pass shows the drift's rate, sigma^2 / tau, not its size). Where
+the trees seen lately show a bias over ``UNDERSTATED_FACTOR`` times the receiver's sigma (a
+receiver that says RTK fixed while it drifts by decimetres), :func:`as_shown` fuses a batch
+with the bias they show: the readings' systematic position covariance and the batch's GNSS-bias
+covariance get the difference, so the gates widen and the floors take it in, exactly as if the
+receiver had stated it. Both are cached per track by its observation count.
+
+Positions in site ENU metres, variances in m^2, times int64 ns.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from edge.fusion.drift import UNDERSTATED_FACTOR, map_tau_s, shown_bias_var
+from edge.fusion.track import Track
+from edge.measure.types import StemObservation
+
+#: the trees the drift check reads: those seen within this time of the newest reading (ns)
+RECENT_NS = 60_000_000_000
+
+
+class DriftStats:
+    """Per-track cache of (observations, own tau, informative, drift variance at
+    ``tau_prior_s``) for tracks with drift moments (edge.fusion.drift.DriftMoments)."""
+
+    def __init__(self, tau_prior_s: float) -> None:
+        self.tau_prior_s = tau_prior_s
+        self._cache: dict[int, tuple[int, float, bool, float | None]] = {}
+
+    def clear(self) -> None:
+        self._cache.clear()
+
+    def forget(self, track_id: int) -> None:
+        self._cache.pop(track_id, None)
+
+    def _stats(self, track: Track) -> tuple[int, float, bool, float | None]:
+        cached = self._cache.get(track.track_id)
+        if cached is None or cached[0] != track.n_obs:
+            d, h = track.drift, track.history
+            assert d is not None
+            cached = (track.n_obs, map_tau_s([(d, h.t_ns, h.counts)]), d.informative(),
+                      d.drift_variance(h.t_ns, self.tau_prior_s, h.counts))
+            self._cache[track.track_id] = cached
+        return cached
+
+    def tau_s(self, tracks: Sequence[Track]) -> float:
+        """The bias's correlation time (s): the median of the informative tracks' own
+        (edge.fusion.drift.map_tau_s); inf with none."""
+        taus = [s[1] for s in map(self._stats, tracks) if s[2]]
+        return float(np.median(np.array(taus))) if taus else math.inf
+
+    def bias_var(self, tracks: Sequence[Track]) -> float | None:
+        """The per-axis bias variance (m^2) the tracks show (edge.fusion.drift.shown_bias_var);
+        None where too few tell."""
+        return shown_bias_var([self._stats(t)[3] for t in tracks])
+
+
+def as_shown(
+    observations: Sequence[StemObservation], gnss_bias_cov_en: np.ndarray,
+    shown_var: float | None,
+) -> tuple[Sequence[StemObservation], np.ndarray, bool]:
+    """A batch and its (2, 2) GNSS-bias covariance, with the bias the trees show (``shown_var``
+    per axis, m^2) where it exceeds UNDERSTATED_FACTOR^2 times the stated one's per-axis
+    variance: the difference added, isotropic, to both; and whether it was."""
+    stated = float(np.trace(gnss_bias_cov_en)) / 2.0
+    if shown_var is None or shown_var <= UNDERSTATED_FACTOR**2 * stated:
+        return observations, gnss_bias_cov_en, False
+    add = (shown_var - stated) * np.eye(2)
+    shown = [replace(o, cov_en_systematic=np.asarray(o.cov_en_systematic) + add)
+             for o in observations]
+    return shown, gnss_bias_cov_en + add, True
