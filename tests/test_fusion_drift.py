@@ -169,7 +169,7 @@ def test_a_receiver_that_tells_its_sigma_is_trusted(float_drive):
     assert 0.5 * 0.15**2 <= with_drift.shown_bias_var() <= 2.0 * 0.15**2
 
 
-def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_trees():
+def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_trees(caplog):
     """The bias drifts by 15 cm over 10 s, the receiver says 1.1 cm (RTK fixed). Without the
     drift check a stem's readings leave its tree's gate as the bias drifts: 41-53 of 60 stems
     came out twice or more over seeds 1-3, and 12-18 % of the 95 % ellipses held their stem.
@@ -187,6 +187,7 @@ def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_tree
     assert coverage >= 0.8, coverage
     assert 0.08**2 <= checked.shown_bias_var() <= 0.25**2
     assert checked.drift_checked > 0.8 * len(drive.batches)
+    assert caplog.text.count("the trees show a GNSS bias of") == 1  # once, not every batch
     coverage, matched = _position_coverage(trusted, trees)
     assert len(trusted.trees()) - matched >= 20
     assert coverage < 0.4, coverage

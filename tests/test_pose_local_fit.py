@@ -83,6 +83,12 @@ def test_the_epoch_sigma_is_the_fixes_white_noise_whatever_the_motion():
     fit = fit_track(t, fixes, int(t[-1]), span_s=2.0)
     assert fit is not None
     assert fit.epoch_sigma_m < 0.012 < fit.sigma_m
+    # a 5 Hz receiver on a vehicle speeding up at 1 m/s^2: second differences of 4 cm, all alike
+    t_s = np.arange(10) / 5.0
+    fixes = np.stack([0.5 * t_s**2, np.zeros_like(t_s)], axis=1) + rng.normal(0.0, 0.006, (10, 2))
+    t = T0_NS + (t_s * 1e9).astype(np.int64)
+    fit = fit_track(t, fixes, int(t[-1]), span_s=2.0)
+    assert fit is not None and fit.epoch_sigma_m < 0.012
 
 
 def test_the_fit_reads_only_the_fixes_up_to_its_end():

@@ -5,16 +5,17 @@ The trees tell two things (edge.fusion.drift): the bias's correlation time
 bias's size that makes their readings scatter as they do (:meth:`DriftStats.bias_var`, at an
 assumed correlation time: a pass shows the drift's rate, sigma^2 / tau, not its size). Where
 the trees seen lately show a bias over ``UNDERSTATED_FACTOR`` times the receiver's sigma (a
-receiver that says RTK fixed while it drifts by decimetres), :func:`as_shown` fuses a batch
-with the bias they show: the readings' systematic position covariance and the batch's GNSS-bias
-covariance get the difference, so the gates widen and the floors take it in, exactly as if the
-receiver had stated it. Both are cached per track by its observation count.
+receiver that says RTK fixed while it drifts by decimetres), :meth:`DriftStats.as_shown` fuses
+a batch with the bias they show: the readings' systematic position covariance and the batch's
+GNSS-bias covariance get the difference, so the gates widen and the floors take it in, exactly
+as if the receiver had stated it. Both readings are cached per track by its observation count.
 
 Positions in site ENU metres, variances in m^2, times int64 ns.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import replace
@@ -25,17 +26,21 @@ from edge.fusion.drift import UNDERSTATED_FACTOR, map_tau_s, shown_bias_var
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
 
+log = logging.getLogger(__name__)
+
 #: the trees the drift check reads: those seen within this time of the newest reading (ns)
 RECENT_NS = 60_000_000_000
 
 
 class DriftStats:
     """Per-track cache of (observations, own tau, informative, drift variance at
-    ``tau_prior_s``) for tracks with drift moments (edge.fusion.drift.DriftMoments)."""
+    ``tau_prior_s``) for tracks with drift moments (edge.fusion.drift.DriftMoments), and the
+    count of batches fused with the bias the trees show (:meth:`as_shown`)."""
 
     def __init__(self, tau_prior_s: float) -> None:
         self.tau_prior_s = tau_prior_s
         self._cache: dict[int, tuple[int, float, bool, float | None]] = {}
+        self.batches_shown = 0
 
     def clear(self) -> None:
         self._cache.clear()
@@ -64,18 +69,23 @@ class DriftStats:
         None where too few tell."""
         return shown_bias_var([self._stats(t)[3] for t in tracks])
 
-
-def as_shown(
-    observations: Sequence[StemObservation], gnss_bias_cov_en: np.ndarray,
-    shown_var: float | None,
-) -> tuple[Sequence[StemObservation], np.ndarray, bool]:
-    """A batch and its (2, 2) GNSS-bias covariance, with the bias the trees show (``shown_var``
-    per axis, m^2) where it exceeds UNDERSTATED_FACTOR^2 times the stated one's per-axis
-    variance: the difference added, isotropic, to both; and whether it was."""
-    stated = float(np.trace(gnss_bias_cov_en)) / 2.0
-    if shown_var is None or shown_var <= UNDERSTATED_FACTOR**2 * stated:
-        return observations, gnss_bias_cov_en, False
-    add = (shown_var - stated) * np.eye(2)
-    shown = [replace(o, cov_en_systematic=np.asarray(o.cov_en_systematic) + add)
-             for o in observations]
-    return shown, gnss_bias_cov_en + add, True
+    def as_shown(
+        self, observations: Sequence[StemObservation], gnss_bias_cov_en: np.ndarray,
+        shown_var: float | None,
+    ) -> tuple[Sequence[StemObservation], np.ndarray]:
+        """A batch and its (2, 2) GNSS-bias covariance, with the bias the trees show
+        (``shown_var`` per axis, m^2) where it exceeds UNDERSTATED_FACTOR^2 times the stated
+        one's per-axis variance: the difference added, isotropic, to both (counted in
+        ``batches_shown``; the first such batch logged as a warning)."""
+        stated = float(np.trace(gnss_bias_cov_en)) / 2.0
+        if shown_var is None or shown_var <= UNDERSTATED_FACTOR**2 * stated:
+            return observations, gnss_bias_cov_en
+        if not self.batches_shown:
+            log.warning("the trees show a GNSS bias of %.3f m per axis against the %.3f m of "
+                        "the pose: fusing with theirs ([fusion] drift_check)",
+                        math.sqrt(shown_var), math.sqrt(stated))
+        self.batches_shown += 1
+        add = (shown_var - stated) * np.eye(2)
+        shown = [replace(o, cov_en_systematic=np.asarray(o.cov_en_systematic) + add)
+                 for o in observations]
+        return shown, gnss_bias_cov_en + add

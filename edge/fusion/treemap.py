@@ -49,7 +49,7 @@ from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p
 
 from edge.fusion.assignment import assign
 from edge.fusion.config import FusionConfig
-from edge.fusion.drift_check import RECENT_NS, DriftStats, as_shown
+from edge.fusion.drift_check import RECENT_NS, DriftStats
 from edge.fusion.estimate import TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
@@ -105,8 +105,6 @@ class TreeMap:
         self._tentative: set[int] = set()
         #: what the trees say of the GNSS bias, cached per track (never stored)
         self._drift = DriftStats(self.config.gate_tau_prior_s)
-        #: batches fused with the GNSS bias the trees show (``config.drift_check``)
-        self.drift_checked = 0
         self.overlap_d2 = float(2 * gammaincinv(0.5, self.config.merge_probability))
 
     # -- state access (used by the store) -------------------------------------------------------
@@ -167,9 +165,8 @@ class TreeMap:
                 self.skipped["non_finite_gnss_bias"] += 1
                 gnss_bias_cov_en = None
             elif self.config.drift_check:
-                observations, gnss_bias_cov_en, shown = as_shown(
+                observations, gnss_bias_cov_en = self._drift.as_shown(
                     observations, gnss_bias_cov_en, self.shown_bias_var())
-                self.drift_checked += shown
         touched: set[int] = set()
         # the trees a changed correction moved: their duplicates (split while the readings were
         # fused with another correction) can be merged now
@@ -348,6 +345,11 @@ class TreeMap:
         """The GNSS bias's correlation time (s) read from the confirmed trees' scatter
         (:func:`edge.fusion.drift.map_tau_s`); inf when no tree tells (then K = 1)."""
         return self._drift.tau_s(self._drift_tracks())
+
+    @property
+    def drift_checked(self) -> int:
+        """Batches fused with the GNSS bias the trees show (``config.drift_check``)."""
+        return self._drift.batches_shown
 
     def shown_bias_var(self) -> float | None:
         """The per-axis GNSS-bias variance (m^2) that the confirmed trees seen in the last

@@ -24,9 +24,10 @@ class TrackFit:
     squares to fixes up to ``t_ref_ns``. ``unit_cov`` is (A^T A)^-1 of the design matrix and
     ``sigma_m`` the fixes' 1-sigma scatter about the fit per axis (m), so the fitted track's
     covariance under white fix noise is sigma_m^2 unit_cov. ``epoch_sigma_m``: the fixes' own
-    epoch-to-epoch 1-sigma per axis (m), read from their second differences (robust: the median;
-    the vehicle's motion, smooth over a tenth of a second, drops out of them, where the fit's
-    scatter also holds what a quadratic misses of a stop or a turn)."""
+    epoch-to-epoch 1-sigma per axis (m), read from their second differences (robust: their
+    median absolute deviation; the vehicle's motion, smooth over a tenth of a second, drops out
+    of them, a steady acceleration with their median, where the fit's scatter also holds what a
+    quadratic misses of a stop or a turn)."""
 
     t_ref_ns: int
     coef: np.ndarray  # (degree + 1, 2), highest power first
@@ -70,7 +71,8 @@ def fit_track(t_ns: np.ndarray, en_m: np.ndarray, t_end_ns: int, span_s: float,
     resid = y - a @ coef
     sigma = float(np.sqrt(np.sum(resid**2) / (2 * (n - degree - 1))))
     # white noise of sigma s gives second differences of sigma s sqrt(6) (epochs about evenly
-    # spaced); the median of |N(0, 1)| is 0.6745
+    # spaced) about the acceleration's a dt^2; the median of |N(0, 1)| is 0.6745
     second = y[2:] - 2.0 * y[1:-1] + y[:-2]
-    epoch_sigma = float(np.median(np.abs(second)) / (0.6745 * np.sqrt(6.0)))
+    spread = np.abs(second - np.median(second, axis=0))
+    epoch_sigma = float(np.median(spread) / (0.6745 * np.sqrt(6.0)))
     return TrackFit(int(t_end_ns), coef, np.linalg.inv(a.T @ a), sigma, epoch_sigma)
