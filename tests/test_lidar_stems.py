@@ -7,8 +7,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from edge.kasa import kasa_circle
 from edge.perception.ground import GroundMap
-from edge.perception.lidar_stems import LidarStemConfig, find_stems, kasa_circle
+from edge.perception.lidar_stems import LidarStemConfig, find_stems
 
 SENSOR = np.array([0.0, 0.0, 1.0])
 

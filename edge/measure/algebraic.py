@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
+from edge.kasa import kasa_circle
 from edge.measure.errors import MeasureError
 
 __all__ = [
@@ -51,17 +52,16 @@ def _spread(p: np.ndarray) -> float:
 
 
 def fit_kasa(xy: np.ndarray) -> tuple[float, float, float]:
-    """Kasa fit: linear least squares of x^2 + y^2 + D x + E y + F = 0. Returns (cx, cy, r) m.
+    """Kasa fit: linear least squares of x^2 + y^2 + D x + E y + F = 0 (edge.kasa). Returns
+    (cx, cy, r) m.
 
     Biased towards small radii on short arcs; fast and fine as an initial value.
     """
     xy = _check_xy(xy)
-    mean = xy.mean(axis=0)
-    p = xy - mean
-    z = (p**2).sum(axis=1)
-    design = np.column_stack([p, np.ones(len(p))])
-    (d, e, f), *_ = np.linalg.lstsq(design, -z, rcond=None)
-    return _from_algebraic(np.array([1.0, d, e, f]), mean, _spread(p))
+    cx, cy, r, _ = kasa_circle(xy)
+    if not r < 1e4 * _spread(xy - xy.mean(axis=0)):
+        raise MeasureError("algebraic circle fit degenerated to a line (points are collinear)")
+    return cx, cy, r
 
 
 def fit_pratt(xy: np.ndarray) -> tuple[float, float, float]:

@@ -45,8 +45,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from edge.kasa import kasa_circle
 from edge.perception.detection import Detection
-from edge.perception.lidar_stems import LidarStemConfig, StemCandidate, find_stems, kasa_circle
+from edge.perception.lidar_stems import LidarStemConfig, StemCandidate, find_stems
 from edge.perception.projection import CameraView, project
 
 __all__ = [

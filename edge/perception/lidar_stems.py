@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.components import link_components
+from edge.kasa import kasa_circle
 
 
 @dataclass(frozen=True)
@@ -83,26 +84,6 @@ class StemCandidate:
     index: np.ndarray  # indices into the window's points of the column around the stem
     lean: tuple[float, float] = (0.0, 0.0)
     cluttered: bool = False  # split out of a cluster too wide for a stem (foliage touching it)
-
-
-def kasa_circle(xy: np.ndarray) -> tuple[float, float, float, float]:
-    """Algebraic least-squares circle: (centre x, centre y, radius, residual RMS), metres;
-    the radius and RMS infinite for collinear points.
-
-    Least squares of u^2 + v^2 = a u + b v + c on the centred points (u, v): centring makes
-    the normal equations block-diagonal, c = mean(u^2 + v^2) and (a, b) from a 2 x 2 solve."""
-    x, y = xy[:, 0], xy[:, 1]
-    mx, my = x.mean(), y.mean()
-    u, v = x - mx, y - my
-    b = u * u + v * v
-    uu, vv, uv, ub, vb = u @ u, v @ v, u @ v, u @ b, v @ b
-    det = uu * vv - uv * uv
-    if not det > 1e-12 * (uu + vv) ** 2:
-        return float(mx), float(my), float("inf"), float("inf")
-    cx, cy = (vv * ub - uv * vb) / (2 * det), (uu * vb - uv * ub) / (2 * det)
-    r = float(np.sqrt(b.mean() + cx * cx + cy * cy))
-    residual = np.hypot(u - cx, v - cy) - r
-    return float(cx + mx), float(cy + my), r, float(np.sqrt(np.mean(residual**2)))
 
 
 def find_stems(
