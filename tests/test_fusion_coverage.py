@@ -136,11 +136,12 @@ def test_coverage_holds_with_anisotropic_covariances_turning_as_the_vehicle_pass
     assert 0.90 <= dbh_cov <= 0.98, dbh_cov
 
 
-def _outline_pass(split: bool, rng_seed: int = 7):
+def _outline_pass(split: bool, rng_seed: int = 7, config: FusionConfig | None = None):
     """400 stems passed at 1-12 m: each reading's DBH errs by the stem outline's harmonics k =
     2..5 (tree phases uniform, sigmas OUTLINE_CM) seen from its view direction, a common 0.3 cm
     and 1 cm of noise. ``split``: the readings say which part is the outline (else all of the
-    systematic sigma is declared common, as before the outline was split off). Returns the fused
+    systematic sigma is declared common, as before the outline was split off). ``config``: the
+    fusion's (default: without the ovality fit, whose own test is below). Returns the fused
     trees' (distance from the path m, DBH error cm, sigma cm)."""
     rng = np.random.default_rng(rng_seed)
     outline_cm = np.array([1.0, 0.4, 0.3, 0.2])
@@ -150,7 +151,7 @@ def _outline_pass(split: bool, rng_seed: int = 7):
     phases = rng.uniform(0.0, 2 * np.pi, (n_trees, 4))
     bias = rng.normal(0.0, common_cm, n_trees)
     sigma_sys = float(np.hypot(common_cm, np.linalg.norm(outline_cm)))
-    treemap = TreeMap(FusionConfig())
+    treemap = TreeMap(config or FusionConfig(ovality_fit=False))
     for step, along in enumerate(np.linspace(-15.0, 15.0, 31)):
         batch = []
         for i in range(n_trees):
@@ -187,6 +188,26 @@ def test_the_outline_share_of_the_dbh_floor_averages_over_the_view_directions():
     for lo_m, hi_m in ((1, 5), (5, 9), (9, 12)):
         part = z[(split[:, 0] >= lo_m) & (split[:, 0] < hi_m)]
         assert 0.85 <= np.sqrt(np.mean(part**2)) <= 1.15, (lo_m, np.sqrt(np.mean(part**2)))
+
+
+def test_the_ovality_fit_takes_the_seen_sides_ovality_off_and_keeps_the_coverage():
+    """The same 400 stems with the ovality fitted from the view directions (edge.fusion.ovality,
+    the default): the DBH errs less (rms 0.60 -> 0.50 cm; within 5 m of the path, where the
+    views span the widest, 0.68 -> 0.45), and the intervals still cover about 95 %. They are
+    nowhere too narrow; within 5 m they are wider than the error (z rms 0.83): the scatter
+    floor's heterogeneity (a noisy estimate, truncated at zero) now binds more often there."""
+    fitted, mean = _outline_pass(True, config=FusionConfig()), _outline_pass(True)
+    for rows in (fitted, mean):
+        rows[:, 0] = rows[:, 0] < 5.0  # near the path
+    rms = {name: [np.sqrt(np.mean(rows[rows[:, 0] == near, 1] ** 2)) for near in (0, 1)]
+           for name, rows in (("fit", fitted), ("mean", mean))}
+    assert rms["fit"][1] < 0.75 * rms["mean"][1], rms
+    assert rms["fit"][0] < rms["mean"][0], rms
+    z = fitted[:, 1] / fitted[:, 2]
+    assert 0.93 <= np.mean(np.abs(z) <= 1.96) <= 0.97
+    for near in (0, 1):
+        z_rms = np.sqrt(np.mean(z[fitted[:, 0] == near] ** 2))
+        assert 0.75 <= z_rms <= 1.1, (near, z_rms)
 
 
 def test_the_outline_scatter_is_what_the_view_directions_do_not_share():

@@ -198,14 +198,14 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
     # stores of schema 1 (no drift column), 2 (no heading sums), 3 (no counts of the DBH
-    # sequence), 4 (no outline sums) and 5 (no outline variances) open, upgraded; their tracks
-    # load without what they lacked, one observation to each entry of the sequence, the whole
-    # DBH floor common
-    outline = ("dbh_outline", "dbh_outline_var")
+    # sequence), 4 (no outline sums), 5 (no outline variances) and 6 (no ovality sums) open,
+    # upgraded; their tracks load without what they lacked, one observation to each entry of
+    # the sequence, the whole DBH floor common, the Kalman filter's DBH
+    outline = ("dbh_outline", "dbh_outline_var", "dbh_ovality")
     for version, dropped in (("1", ("drift", "heading", "dbh_counts", *outline)),
                              ("2", ("heading", "dbh_counts", *outline)),
                              ("3", ("dbh_counts", *outline)), ("4", outline),
-                             ("5", ("dbh_outline_var",))):
+                             ("5", outline[1:]), ("6", ("dbh_ovality",))):
         old = tmp_path / f"v{version}.sqlite"
         with TreeStore(old) as store:
             store.save_all(first)
@@ -221,12 +221,13 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
                        for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
             assert all(not t.floor_sums.outline_var_dbh.any() for t in upgraded.tracks())
+            assert all(t.ovality is None for t in upgraded.tracks())
             if "dbh_outline" in dropped:
                 assert all(not t.floor_sums.outline_dbh.any() for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
-                               ).fetchone() == ("6",)
+                               ).fetchone() == ("7",)
 
 
 def test_outline_sums_round_trip_bit_for_bit(tmp_path):
@@ -249,3 +250,6 @@ def test_outline_sums_round_trip_bit_for_bit(tmp_path):
     assert np.array_equal(a.floor_sums.outline_dbh, b.floor_sums.outline_dbh)
     assert np.array_equal(a.floor_sums.outline_var_dbh, b.floor_sums.outline_var_dbh)
     assert np.array_equal(a.floor(), b.floor())
+    assert np.array_equal(a.ovality.to_array(), b.ovality.to_array())
+    ea, eb = a.estimate(FusionConfig()), b.estimate(FusionConfig())
+    assert (ea.dbh_cm, ea.sigma_dbh_cm) == (eb.dbh_cm, eb.sigma_dbh_cm)

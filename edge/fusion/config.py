@@ -80,6 +80,10 @@ class FusionConfig:
         says RTK fixed while it drifts by decimetres), fuse the readings with the bias the trees
         show instead (TreeMap.shown_bias_var): the gates widen and the floors take it in, so a
         stem's drifting readings stay one tree. False: the receiver's sigma is trusted.
+    ovality_fit: report a tree's DBH as the mean over all view directions, its stem's ovality
+        fitted from the trend of its readings with the direction they were seen from
+        (edge.fusion.ovality), instead of the mean of its readings. False: the Kalman filter's
+        DBH, the ovality a floor term.
     """
 
     gate_probability: float = 0.9999
@@ -99,6 +103,7 @@ class FusionConfig:
     scatter_floor: bool = True
     position_scatter_floor: bool = True
     drift_check: bool = True
+    ovality_fit: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

@@ -87,6 +87,12 @@ class FloorSums:
         s[2, 2] = (self.sum_dbh**2 + float(np.vdot(outline, outline).real)) / self.w_dbh**2
         return s
 
+    def harmonic_var_cm2(self, index: int) -> float:
+        """Outline harmonic SHAPE_HARMONICS[index]'s share of the DBH floor (cm^2)."""
+        if self.w_dbh <= 0:
+            return 0.0
+        return float(abs(self.outline_dbh[index]) ** 2) / self.w_dbh**2
+
     def outline_scatter_cm2(self) -> float:
         """The DBH variance (cm^2) by which the outline makes the readings scatter about their
         weighted mean, expected over the tree's unknown phases: sum over the harmonics of the

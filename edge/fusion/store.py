@@ -30,21 +30,24 @@ from edge.fusion.estimate import TrackStatus
 from edge.fusion.floor import FloorSums
 from edge.fusion.heading_check import HeadingSums
 from edge.fusion.history import History
+from edge.fusion.ovality import OvalitySums
 from edge.fusion.track import Track
 from edge.fusion.treemap import TreeMap
 
 #: what each schema added to the one before (schema k + 1 ran the first k): a store of an
 #: older schema is upgraded in place by the rest (1: no drift moments, 2: no heading sums, 3: no
-#: observation counts of the DBH sequence, 4: no outline sums, 5: no outline variances; missing
-#: moments and sums load as None, missing counts as one observation per entry, missing outline
-#: sums as zeros: the whole systematic DBH sigma common, as those schemas fused it; missing
-#: outline variances as zeros: no outline scatter expected in the scatter floor)
+#: observation counts of the DBH sequence, 4: no outline sums, 5: no outline variances, 6: no
+#: ovality sums; missing moments and sums load as None, missing counts as one observation per
+#: entry, missing outline sums as zeros: the whole systematic DBH sigma common, as those schemas
+#: fused it; missing outline variances as zeros: no outline scatter expected in the scatter
+#: floor; missing ovality sums as None: the Kalman filter's DBH, as those schemas reported it)
 _MIGRATIONS = (
     "ALTER TABLE tracks ADD COLUMN drift BLOB",
     "ALTER TABLE tracks ADD COLUMN heading BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_counts BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_outline BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_outline_var BLOB",
+    "ALTER TABLE tracks ADD COLUMN dbh_ovality BLOB",
 )
 SCHEMA_VERSION = str(len(_MIGRATIONS) + 1)
 _UPGRADES = {str(k + 1): _MIGRATIONS[k:] for k in range(len(_MIGRATIONS))}
@@ -72,7 +75,8 @@ CREATE TABLE IF NOT EXISTS tracks (
     heading BLOB,
     dbh_counts BLOB,
     dbh_outline BLOB,
-    dbh_outline_var BLOB
+    dbh_outline_var BLOB,
+    dbh_ovality BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
@@ -80,9 +84,9 @@ CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
     "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts, "
-    "dbh_outline, dbh_outline_var"
+    "dbh_outline, dbh_outline_var, dbh_ovality"
 )
-_N_COLUMNS = 21
+_N_COLUMNS = 22
 
 
 class StoreError(InputError):
@@ -117,6 +121,7 @@ def _row(track: Track) -> tuple:
         _f64(h.counts),
         _f64(track.floor_sums.outline_dbh.view(np.float64)),  # (real, imag) pairs
         _f64(track.floor_sums.outline_var_dbh),
+        None if track.ovality is None else _f64(track.ovality.to_array()),
     )
 
 
@@ -170,6 +175,7 @@ def _track(row: tuple) -> Track:
         counts,
         outline,
         outline_var,
+        ovality,
     ) = row
     floor_sums = FloorSums(float(w_pos), np.frombuffer(s_pos, dtype="<f8").reshape(2, 2).copy(),
                            float(w_dbh), float(s_dbh))
@@ -194,6 +200,8 @@ def _track(row: tuple) -> Track:
         drift=_drift(drift),
         heading=None if heading is None else HeadingSums.from_array(
             np.frombuffer(heading, dtype="<f8")),
+        ovality=None if ovality is None else OvalitySums.from_array(
+            np.frombuffer(ovality, dtype="<f8")),
     )
 
 

@@ -18,7 +18,8 @@ uncorrelated.
   mean of the observations' systematic square roots; the stem outline's DBH share averaged over
   the view directions).
 - The reported covariance is P + M M^T: a floor that 50 correlated observations do not shrink by
-  sqrt(50).
+  sqrt(50). The reported DBH fits the stem's ovality from the view directions, its variance in
+  place of the floor's ovality share (edge.fusion.ovality).
 - Except for the GNSS bias, which is not constant but drifts (edge.fusion.drift): when the tree
   map is given each batch's GNSS-bias covariance C, the track also keeps ``drift`` moments, and
   with the map's correlation time tau the floor's GNSS share is K(tau) C_bar instead of C_bar
@@ -49,6 +50,7 @@ from edge.fusion.observation import (
     psd_clip,
     systematic_covariance,
 )
+from edge.fusion.ovality import OvalitySums
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
@@ -77,6 +79,7 @@ class Track:
         units: tuple[str, ...],
         drift: DriftMoments | None = None,
         heading: HeadingSums | None = None,
+        ovality: OvalitySums | None = None,
     ) -> None:
         self.track_id = track_id
         #: filter state (3, 1) and its covariance (3, 3), random part only
@@ -96,6 +99,8 @@ class Track:
         self.drift = drift
         #: the heading check's sums of its readings (None: no antenna position was given)
         self.heading = heading
+        #: the DBH regression on the view directions (edge.fusion.ovality; None: not kept)
+        self.ovality = ovality
         #: ((n_obs, tau), K) of the last gnss_average_factor call (derived, never stored)
         self._k_cache: tuple[tuple[int, float], float] | None = None
 
@@ -138,6 +143,7 @@ class Track:
             units=(config.unit_id,),
             drift=drift,
             heading=None if antenna_en is None else HeadingSums.first(obs, antenna_en, yaw_rad),
+            ovality=OvalitySums.first(obs, float(r[2, 2])),
         )
 
     # -- the filter -----------------------------------------------------------------------------
@@ -224,14 +230,29 @@ class Track:
                 s[:2, :2] += add * np.eye(2)
         return s
 
-    def dbh_floor_var(self, config: FusionConfig, floor: np.ndarray) -> float:
-        """The reported DBH systematic variance (cm^2): ``floor[2, 2]`` (:meth:`floor`), with
-        ``config.scatter_floor`` at least the readings' heterogeneity beyond what their outline
-        makes them scatter by (History.heterogeneity_cm2, FloorSums.outline_scatter_cm2)."""
-        var = float(floor[2, 2])
+    def dbh_floor_var(self, config: FusionConfig, var_cm2: float) -> float:
+        """A DBH systematic variance (cm^2) as reported: with ``config.scatter_floor`` at least
+        the readings' heterogeneity beyond their outline's scatter (History.heterogeneity_cm2)."""
         if not config.scatter_floor:
-            return var
-        return max(var, self.history.heterogeneity_cm2(self.floor_sums.outline_scatter_cm2()))
+            return var_cm2
+        return max(var_cm2, self.history.heterogeneity_cm2(self.floor_sums.outline_scatter_cm2()))
+
+    def dbh_estimate(self, config: FusionConfig, floor: np.ndarray, view_bias: float = 0.0
+                     ) -> tuple[float, float, float]:
+        """(DBH cm, its random variance, its systematic variance cm^2) as reported, ``floor`` the
+        (3, 3) :meth:`reported_floor`: the Kalman filter's DBH; with ``config.ovality_fit`` the
+        regression's on the view directions (edge.fusion.ovality; ``view_bias``: what the map's
+        trees share along them), its variance beyond the filter's for the floor's ovality share;
+        with ``config.dbh_filter`` other than "fusion" that filter's. Floored by dbh_floor_var."""
+        dbh, var_random, var_floor = float(self._x[2, 0]), float(self._p[2, 2]), float(floor[2, 2])
+        if config.dbh_filter != "fusion":
+            dbh, var_random = apply_filter(config.dbh_filter, self.history.values_cm,
+                                           self.history.sigmas_cm)
+        elif config.ovality_fit and self.ovality is not None:
+            dbh, fitted = self.ovality.dbh(view_bias)
+            var_floor = (max(var_floor - self.floor_sums.harmonic_var_cm2(0), 0.0)
+                         + max(fitted - var_random, 0.0))
+        return dbh, var_random, self.dbh_floor_var(config, var_floor)
 
     def process_noise(self, t_ns: int, config: FusionConfig) -> np.ndarray:
         """(3, 3) process noise of the static model from the last observation to t_ns."""
@@ -257,6 +278,8 @@ class Track:
         self._x, self._p = kalman.update(x, p, observation_vector(obs), r)
         s = systematic_covariance(obs)
         self.floor_sums.add(obs, r, s)
+        if self.ovality is not None:
+            self.ovality.add(obs, float(r[2, 2]))
         if self.drift is not None:
             if gnss_bias_cov_en is None:
                 self.drift = None  # an observation of unknown GNSS bias: back to the full floor
@@ -302,6 +325,9 @@ class Track:
         self._x = x.reshape(3, 1)
         self._p = 0.5 * (p + p.T)
         self.floor_sums.merge(other.floor_sums)
+        self.ovality = None if other.ovality is None else self.ovality
+        if self.ovality is not None and other.ovality is not None:
+            self.ovality.merge(other.ovality)
         if self.drift is not None and other.drift is not None:
             self.drift.merge(other.drift)
         else:
@@ -327,21 +353,16 @@ class Track:
         return self.status is TrackStatus.TENTATIVE and now_ns - self.first_seen_ns > window_ns
 
     def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
-                 heading: HeadingEstimate | None = None) -> TreeEstimate:
+                 heading: HeadingEstimate | None = None, view_bias: float = 0.0
+                 ) -> TreeEstimate:
         """The reported tree: filter state with the systematic floor (:meth:`reported_floor` at
         the map's GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
         ``heading``: the heading bias to take off (edge.fusion.heading_check; None: none): the
         position moves by what the bias turned it by less what its readings' corrections took
         off already (so with None those are undone), and the bias's sigma enters the
-        covariance.
-
-        With ``config.dbh_filter`` other than "fusion" the DBH and the random part of its sigma
-        come from that temporal filter over the DBH sequence instead; the floor is added alike.
-        The DBH floor is :meth:`dbh_floor_var`.
+        covariance. The DBH and its sigma are :meth:`dbh_estimate`'s (``view_bias``: there).
         """
-        x = self.x
-        p = self._p
-        s = self.reported_floor(config, gnss_tau_s)
+        x, p, s = self.x, self._p, self.reported_floor(config, gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
         if self.heading is not None and self.heading.n and (heading is not None
@@ -352,11 +373,7 @@ class Track:
                 u = self.heading.mean_turn()
                 cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
         cov = 0.5 * (cov + cov.T)
-        dbh = float(x[2])
-        dbh_var_random = float(p[2, 2])
-        if config.dbh_filter != "fusion":
-            dbh, dbh_var_random = apply_filter(config.dbh_filter, self.history.values_cm,
-                                               self.history.sigmas_cm)
+        dbh, dbh_var_random, dbh_var_floor = self.dbh_estimate(config, s, view_bias)
         cov.setflags(write=False)
         return TreeEstimate(
             tree_id=self.track_id,
@@ -364,7 +381,7 @@ class Track:
             north_m=north,
             cov_en=cov,
             dbh_cm=dbh,
-            sigma_dbh_cm=float(np.sqrt(dbh_var_random + self.dbh_floor_var(config, s))),
+            sigma_dbh_cm=float(np.sqrt(dbh_var_random + dbh_var_floor)),
             n_obs=self.n_obs,
             based_on="+".join(self.based_on),
             first_seen_ns=self.first_seen_ns,

@@ -32,6 +32,7 @@ Per batch (one scan's observations):
    edge.fusion.drift_check), a batch is fused with theirs: in the gates and floors alike.
 8. Output: given each batch's antenna position, a heading bias read from the trees' readings
    is taken off them where the rig's heading sigma does not cover it (edge.fusion.heading_check).
+9. Output: a tree's DBH is its mean over all view directions, its ovality fitted (ovality.py).
 
 Deterministic: a batch is sorted by (t_ns, east, north, dbh) before use, candidates are visited in
 id order, new ids come from a counter, no set or dict iteration order reaches the result.
@@ -66,6 +67,7 @@ from edge.fusion.observation import (
     observation_vector,
     systematic_covariance,
 )
+from edge.fusion.ovality import view_bias
 from edge.fusion.overlap import shadowed_ids
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
@@ -140,12 +142,9 @@ class TreeMap:
         return changed, removed
 
     # -- the update -----------------------------------------------------------------------------
-    def update(
-        self,
-        observations: Sequence[StemObservation],
-        gnss_bias_cov_en: np.ndarray | None = None,
-        antenna_en: np.ndarray | None = None,
-    ) -> list[int]:
+    def update(self, observations: Sequence[StemObservation],
+               gnss_bias_cov_en: np.ndarray | None = None,
+               antenna_en: np.ndarray | None = None) -> list[int]:
         """Fold in one batch of observations; returns the sorted ids of confirmed trees whose
         estimate changed (``last_removed`` then lists confirmed trees merged away).
 
@@ -181,9 +180,8 @@ class TreeMap:
                 self.skipped[reason] += 1
                 log.warning("skipped an observation at t_ns=%d: %s", obs.t_ns, reason)
         if usable:
-            batch = sorted(
-                usable, key=lambda o: (o.t_ns, o.east_m, o.north_m, o.dbh_cm, o.n_points)
-            )
+            batch = sorted(usable, key=lambda o: (o.t_ns, o.east_m, o.north_m, o.dbh_cm,
+                                                  o.n_points))
             now = max(o.t_ns for o in batch)
             self.clock_ns = now if self.clock_ns is None else max(self.clock_ns, now)
             tau = math.inf
@@ -197,9 +195,8 @@ class TreeMap:
                 if track_id is None:
                     track_id = self.next_id
                     self.next_id += 1
-                    self._tracks[track_id] = Track.start(
-                        track_id, obs, self.config, gnss_bias_cov_en, antenna_en, yaw
-                    )
+                    self._tracks[track_id] = Track.start(track_id, obs, self.config,
+                                                         gnss_bias_cov_en, antenna_en, yaw)
                     if self._tracks[track_id].status is TrackStatus.TENTATIVE:
                         self._tentative.add(track_id)
                 else:
@@ -240,12 +237,9 @@ class TreeMap:
             self.heading_applied = applied
         return self.heading_applied, sorted(realigned)
 
-    def _associate(
-        self,
-        batch: Sequence[StemObservation],
-        gnss_bias_cov_en: np.ndarray | None = None,
-        gnss_tau_s: float = math.inf,
-    ) -> dict[int, int]:
+    def _associate(self, batch: Sequence[StemObservation],
+                   gnss_bias_cov_en: np.ndarray | None = None,
+                   gnss_tau_s: float = math.inf) -> dict[int, int]:
         """Batch index -> track id, by gate and one global assignment (with
         ``config.correlated_gate`` the batch's GNSS-bias covariance and the map's correlation
         time take the GNSS bias a tentative track shares with the observation off its gate:
@@ -366,8 +360,7 @@ class TreeMap:
         within what the GNSS drift between the two tracks' scans explains
         (:func:`edge.fusion.overlap.shadow`): partial arcs of a thick stem seen in a few
         scans whose GNSS error the stem's average over its pass does not share. A small stem
-        touching a thick one, seen in the same scans, shares their GNSS error and stays a
-        tree."""
+        touching a thick one, seen in the same scans, shares their GNSS error: a tree."""
         confirmed = {t.track_id: t for t in self.tracks() if t.status is TrackStatus.CONFIRMED}
         tau = self.gnss_bias_tau_s() if self.config.shadow_overlap else math.inf
         return shadowed_ids(confirmed, self._grid.near, tau, self.overlap_d2,
@@ -388,12 +381,18 @@ class TreeMap:
         return correction_of(self.reported() if reported is None else reported,
                              self.heading_sigma_deg)
 
+    def view_bias(self, reported: list[Track]) -> float:
+        """What the ``reported`` trees' readings share along their view directions
+        (edge.fusion.ovality.view_bias; 0 without ``ovality_fit``)."""
+        sums = [t.ovality for t in reported if t.ovality is not None]
+        return view_bias(sums) if self.config.ovality_fit else 0.0
+
     def trees(self) -> list[TreeEstimate]:
         """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
         :meth:`heading_correction` taken off."""
         tau, reported = self.gnss_bias_tau_s(), self.reported()
-        heading = self.heading_correction(reported)
-        return [t.estimate(self.config, tau, heading) for t in reported]
+        heading, bias = self.heading_correction(reported), self.view_bias(reported)
+        return [t.estimate(self.config, tau, heading, bias) for t in reported]
 
     def __len__(self) -> int:
         """The number of reported trees (as :meth:`trees` gives)."""

@@ -93,16 +93,16 @@ class ReportBuilder:
         trees = treemap.trees()
         tentative = sum(1 for t in treemap.tracks() if t.status is TrackStatus.TENTATIVE)
         series = []  # each reported tree's DBH sequence with the fusion's estimate
-        for t in treemap.reported():
+        for t, tree in zip(treemap.reported(), trees, strict=True):
             h = t.history
-            series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, float(t.x[2]),
+            series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, tree.dbh_cm,
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
         tau = treemap.gnss_bias_tau_s()
         from_scatter = pos_from_scatter = 0
         for t in treemap.reported():
             floor, reported = t.floor(tau), t.reported_floor(treemap.config, tau)
-            from_scatter += t.dbh_floor_var(treemap.config, floor) > floor[2, 2]
+            from_scatter += t.dbh_floor_var(treemap.config, floor[2, 2]) > floor[2, 2]
             pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(floor[:2, :2])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         report: dict[str, Any] = {
