@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from edge.fusion import FusionConfig, TreeMap
-from edge.fusion.ovality import OvalitySums, view_bias
+from edge.fusion.ovality import MODEL_PRIOR, OvalityPrior, OvalitySums, map_prior
 from edge.fusion.synthetic import T0_NS, observation
 
 OUTLINE = (1.2, 0.3, 0.2, 0.1)  # cm per harmonic k = 2..5, a reading's outline sigmas
@@ -95,15 +95,17 @@ def test_the_tree_map_reports_the_direction_mean():
 
 
 def _pass_map(rng: np.random.Generator, shared_cm: float, ovality_cm: float,
-              n_trees: int = 60) -> tuple[list[OvalitySums], np.ndarray]:
-    """Stems of DBH 30 cm passed along a straight road, each seen from 10-170 deg of its own
-    abeam direction (more readings abeam): their readings wider by ``shared_cm`` cos 2 (view -
-    abeam) (the pass's geometry, common to all) and by their own ovality of random phase.
+              n_trees: int = 60, half_deg: float = 80.0) -> tuple[list[OvalitySums], np.ndarray]:
+    """Stems of DBH 30 cm passed along a straight road, each seen within ``half_deg`` of its
+    own abeam direction (more readings abeam; 80: from 10-170 deg): their readings wider by
+    ``shared_cm`` cos 2 (view - abeam) (the pass's geometry, common to all) and by their own
+    ovality of random phase.
     Returns each tree's sums and the tape DBH's error of their mean readings."""
     sums, mean_err = [], []
     for _ in range(n_trees):
         abeam = rng.uniform(0, 2 * np.pi)
-        offsets = np.radians(np.concatenate([np.linspace(-80, 80, 30), rng.normal(0, 20, 30)]))
+        offsets = np.radians(np.concatenate([np.linspace(-half_deg, half_deg, 30),
+                                             rng.normal(0, half_deg / 4, 30)]))
         psi = abeam + offsets
         readings = _readings(psi, rng, ovality_cm=ovality_cm, phase=rng.uniform(0, np.pi))
         readings = [replace(o, dbh_cm=o.dbh_cm + shared_cm * np.cos(2 * d))
@@ -120,12 +122,47 @@ def test_what_every_pass_shares_is_not_taken_for_ovality():
     Stems with their own ovality and no shared trend show no view bias."""
     rng = np.random.default_rng(6)
     sums, mean_err = _pass_map(rng, shared_cm=1.0, ovality_cm=0.0)
-    bias = view_bias(sums)
+    bias = map_prior(sums).along_view
     assert bias > 0.3
     alone = np.array([s.dbh()[0] - 30.0 for s in sums])
-    shared = np.array([s.dbh(bias)[0] - 30.0 for s in sums])
+    shared = np.array([s.dbh(OvalityPrior(bias))[0] - 30.0 for s in sums])
     assert np.mean(alone - mean_err) < -0.3
     assert abs(np.mean(shared - mean_err)) < 0.1
     oval, _ = _pass_map(rng, shared_cm=0.0, ovality_cm=2.5)
-    assert abs(view_bias(oval)) < 0.5  # its standard error here: about 0.2
-    assert view_bias(oval[:4]) == 0.0  # too few trees tell
+    assert abs(map_prior(oval).along_view) < 0.5  # its standard error here: about 0.2
+    assert map_prior(oval[:4]) == OvalityPrior()  # too few trees tell
+
+
+def _coverage_and_z_rms(sums: list[OvalitySums], prior: OvalityPrior) -> tuple[float, float]:
+    """The share of 95 % intervals that cover the tape DBH (30 cm), and the rms of z."""
+    fits = np.array([s.dbh(prior) for s in sums])
+    z = (fits[:, 0] - 30.0) / np.sqrt(fits[:, 1])
+    return float(np.mean(np.abs(z) < 1.96)), float(np.sqrt(np.mean(z**2)))
+
+
+def test_stems_more_oval_than_modelled_widen_the_fit_to_their_error():
+    """Stems of 4 cm ovality (random phase) seen from +-30 deg about abeam only, where the
+    prior decides most of the fit: with the outline model's 1.2 cm the intervals cover 3 in 4;
+    the map's marginal likelihood finds the spread (4 / 1.2 / sqrt 2 = 2.4 per component) and
+    the fit's variance becomes its error's. Stems as oval as modelled leave the scale at 1."""
+    sums, _ = _pass_map(np.random.default_rng(7), 0.0, 4.0, n_trees=80, half_deg=30.0)
+    prior = map_prior(sums)
+    assert 2.0 < prior.scale < 2.8
+    coverage, _ = _coverage_and_z_rms(sums, MODEL_PRIOR)
+    assert coverage < 0.85
+    coverage, z_rms = _coverage_and_z_rms(sums, prior)
+    assert coverage > 0.93 and 0.8 < z_rms < 1.2
+    assert map_prior(sums, fit_scale=False).scale == 1.0
+    modelled, _ = _pass_map(np.random.default_rng(7), 0.0, 1.2, n_trees=80, half_deg=30.0)
+    assert map_prior(modelled).scale == pytest.approx(1.0, abs=0.01)
+
+
+def test_the_view_bias_standard_error_is_its_spread_over_maps():
+    """Over 30 maps of oval stems with no shared trend the view bias read is noise: its
+    stated standard error matches its spread (z rms within 0.75-1.3)."""
+    rng = np.random.default_rng(8)
+    z = []
+    for _ in range(30):
+        prior = map_prior(_pass_map(rng, 0.0, 2.5, n_trees=30, half_deg=30.0)[0])
+        z.append(prior.along_view / np.sqrt(prior.along_view_var))
+    assert 0.75 < np.sqrt(np.mean(np.square(z))) < 1.3

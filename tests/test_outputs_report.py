@@ -53,6 +53,8 @@ def test_report_counts_budget_and_filters(tmp_path):
     assert budget["observation_dbh_systematic_cm_rms"] == pytest.approx(0.5)
     assert budget["tree_dbh_sigma_cm_rms"] > 0.5  # the systematic floor stays
     assert budget["trees_dbh_floor_from_scatter"] == 1  # the second tree's, not the first's
+    # two trees of under 10 readings do not tell the ovality prior: the model's stands
+    assert budget["ovality_prior"] == {"along_view": 0.0, "along_view_sigma": 0.0, "scale": 1.0}
     assert report["timings_s"]["fusion"] == {"total": 0.75, "calls": 2}
     figures = report["temporal_filters"]["figures"]
     assert figures["median"]["mae_cm"] == pytest.approx(abs(np.median(dbh) - 30.0))

@@ -84,6 +84,10 @@ class FusionConfig:
         fitted from the trend of its readings with the direction they were seen from
         (edge.fusion.ovality), instead of the mean of its readings. False: the Kalman filter's
         DBH, the ovality a floor term.
+    ovality_scale: with ``ovality_fit``, the fit's variance as its error where the stems'
+        ovality spreads as the map's trees show (edge.fusion.ovality.map_prior: more oval than
+        the outline model, or a shrub that hides a side from some directions), never less than
+        the model's. False: the outline model's spread.
     """
 
     gate_probability: float = 0.9999
@@ -104,6 +108,7 @@ class FusionConfig:
     position_scatter_floor: bool = True
     drift_check: bool = True
     ovality_fit: bool = True
+    ovality_scale: bool = True
 
     def __post_init__(self) -> None:
         for name in ("gate_probability", "merge_probability"):

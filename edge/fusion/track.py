@@ -50,7 +50,7 @@ from edge.fusion.observation import (
     psd_clip,
     systematic_covariance,
 )
-from edge.fusion.ovality import OvalitySums
+from edge.fusion.ovality import MODEL_PRIOR, OvalityPrior, OvalitySums
 from edge.fusion.temporal import apply_filter
 from edge.measure.types import StemObservation
 
@@ -237,19 +237,19 @@ class Track:
             return var_cm2
         return max(var_cm2, self.history.heterogeneity_cm2(self.floor_sums.outline_scatter_cm2()))
 
-    def dbh_estimate(self, config: FusionConfig, floor: np.ndarray, view_bias: float = 0.0
-                     ) -> tuple[float, float, float]:
+    def dbh_estimate(self, config: FusionConfig, floor: np.ndarray,
+                     prior: OvalityPrior = MODEL_PRIOR) -> tuple[float, float, float]:
         """(DBH cm, its random variance, its systematic variance cm^2) as reported, ``floor`` the
         (3, 3) :meth:`reported_floor`: the Kalman filter's DBH; with ``config.ovality_fit`` the
-        regression's on the view directions (edge.fusion.ovality; ``view_bias``: what the map's
-        trees share along them), its variance beyond the filter's for the floor's ovality share;
+        regression's on the view directions (edge.fusion.ovality; ``prior``: what the map's
+        trees tell of their ovality), its variance beyond the filter's for the floor's ovality;
         with ``config.dbh_filter`` other than "fusion" that filter's. Floored by dbh_floor_var."""
         dbh, var_random, var_floor = float(self._x[2, 0]), float(self._p[2, 2]), float(floor[2, 2])
         if config.dbh_filter != "fusion":
             dbh, var_random = apply_filter(config.dbh_filter, self.history.values_cm,
                                            self.history.sigmas_cm)
         elif config.ovality_fit and self.ovality is not None:
-            dbh, fitted = self.ovality.dbh(view_bias)
+            dbh, fitted = self.ovality.dbh(prior)
             var_floor = (max(var_floor - self.floor_sums.harmonic_var_cm2(0), 0.0)
                          + max(fitted - var_random, 0.0))
         return dbh, var_random, self.dbh_floor_var(config, var_floor)
@@ -353,14 +353,14 @@ class Track:
         return self.status is TrackStatus.TENTATIVE and now_ns - self.first_seen_ns > window_ns
 
     def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
-                 heading: HeadingEstimate | None = None, view_bias: float = 0.0
-                 ) -> TreeEstimate:
+                 heading: HeadingEstimate | None = None,
+                 ovality: OvalityPrior = MODEL_PRIOR) -> TreeEstimate:
         """The reported tree: filter state with the systematic floor (:meth:`reported_floor` at
         the map's GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
         ``heading``: the heading bias to take off (edge.fusion.heading_check; None: none): the
         position moves by what the bias turned it by less what its readings' corrections took
         off already (so with None those are undone), and the bias's sigma enters the
-        covariance. The DBH and its sigma are :meth:`dbh_estimate`'s (``view_bias``: there).
+        covariance. The DBH and its sigma are :meth:`dbh_estimate`'s (``ovality``: its prior).
         """
         x, p, s = self.x, self._p, self.reported_floor(config, gnss_tau_s)
         cov = p[:2, :2] + s[:2, :2]
@@ -373,7 +373,7 @@ class Track:
                 u = self.heading.mean_turn()
                 cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
         cov = 0.5 * (cov + cov.T)
-        dbh, dbh_var_random, dbh_var_floor = self.dbh_estimate(config, s, view_bias)
+        dbh, dbh_var_random, dbh_var_floor = self.dbh_estimate(config, s, ovality)
         cov.setflags(write=False)
         return TreeEstimate(
             tree_id=self.track_id,

@@ -67,7 +67,7 @@ from edge.fusion.observation import (
     observation_vector,
     systematic_covariance,
 )
-from edge.fusion.ovality import view_bias
+from edge.fusion.ovality import MODEL_PRIOR, OvalityPrior, map_prior
 from edge.fusion.overlap import shadowed_ids
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
@@ -381,18 +381,18 @@ class TreeMap:
         return correction_of(self.reported() if reported is None else reported,
                              self.heading_sigma_deg)
 
-    def view_bias(self, reported: list[Track]) -> float:
-        """What the ``reported`` trees' readings share along their view directions
-        (edge.fusion.ovality.view_bias; 0 without ``ovality_fit``)."""
-        sums = [t.ovality for t in reported if t.ovality is not None]
-        return view_bias(sums) if self.config.ovality_fit else 0.0
+    def ovality_prior(self, reported: list[Track]) -> OvalityPrior:
+        """What the ``reported`` trees tell of their ovality (edge.fusion.ovality.map_prior; the
+        model's own without ``ovality_fit``, its scale without ``ovality_scale``)."""
+        c, sums = self.config, [t.ovality for t in reported if t.ovality is not None]
+        return map_prior(sums, c.ovality_scale) if c.ovality_fit else MODEL_PRIOR
 
     def trees(self) -> list[TreeEstimate]:
         """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
         :meth:`heading_correction` taken off."""
         tau, reported = self.gnss_bias_tau_s(), self.reported()
-        heading, bias = self.heading_correction(reported), self.view_bias(reported)
-        return [t.estimate(self.config, tau, heading, bias) for t in reported]
+        heading, ovality = self.heading_correction(reported), self.ovality_prior(reported)
+        return [t.estimate(self.config, tau, heading, ovality) for t in reported]
 
     def __len__(self) -> int:
         """The number of reported trees (as :meth:`trees` gives)."""

@@ -2,7 +2,7 @@
 tree's position and DBH variance (what the wire's sys_pos / sys_dbh carry).
 
 Only the tree map's public state is read (``reported()``, ``gnss_bias_tau_s()``,
-``heading_correction()``, ``view_bias()``, ``Track.reported_floor``, ``Track.dbh_estimate``,
+``heading_correction()``, ``ovality_prior()``, ``Track.reported_floor``, ``Track.dbh_estimate``,
 ``Track.estimate``), so a unit publishes exactly the trees and sigmas of its own inventory.
 """
 
@@ -31,14 +31,14 @@ def own_evidence(tree_map: TreeMap) -> Evidence:
     sys_pos: list[float] = []
     sys_dbh: list[float] = []
     tau, reported = tree_map.gnss_bias_tau_s(), tree_map.reported()
-    heading, bias = tree_map.heading_correction(reported), tree_map.view_bias(reported)
+    heading, ovality = tree_map.heading_correction(reported), tree_map.ovality_prior(reported)
     for track in reported:
-        est = track.estimate(tree_map.config, tau, heading, bias)
+        est = track.estimate(tree_map.config, tau, heading, ovality)
         s = track.reported_floor(tree_map.config, tau)
         total_pos = float(np.trace(est.cov_en))
         total_dbh = est.sigma_dbh_cm**2
         trees.append(est)
         sys_pos.append(float(np.trace(s[:2, :2])) / total_pos if total_pos > 0 else 0.0)
-        var_sys = track.dbh_estimate(tree_map.config, s, bias)[2]
+        var_sys = track.dbh_estimate(tree_map.config, s, ovality)[2]
         sys_dbh.append(var_sys / total_dbh if total_dbh > 0 else 0.0)
     return Evidence(trees, sys_pos, sys_dbh)

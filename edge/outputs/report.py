@@ -18,6 +18,10 @@ and :meth:`ReportBuilder.build` turns it, with the tree map, into one JSON-ready
   batches fused with the GNSS bias the trees show instead of the receiver's (``[fusion]
   drift_check``: they showed over 3x its sigma), and ``gnss_bias_sigma_from_trees_m`` that bias's
   1-sigma per axis (m) as the trees seen in the last minute show it (null where too few tell);
+  ``ovality_prior``: what the trees tell of their stems' ovality (``[fusion] ovality_fit``,
+  edge.fusion.ovality.map_prior), in units of the outline model's harmonic-2 sigma: the view
+  bias ``along_view`` with its ``along_view_sigma``, and the ovality's spread ``scale`` (1: as
+  modelled, more: more oval than modelled, or something that trends with the view direction);
 - ``timings_s``: total seconds per named stage and calls;
 - ``temporal_filters``: :func:`edge.fusion.temporal.compare_filters` over the confirmed trees
   (with truth where a truth DBH per tree id is given).
@@ -105,6 +109,7 @@ class ReportBuilder:
             from_scatter += t.dbh_floor_var(treemap.config, floor[2, 2]) > floor[2, 2]
             pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(floor[:2, :2])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
+        ovality = treemap.ovality_prior(treemap.reported())
         report: dict[str, Any] = {
             "counts": {
                 "observations": self.observations,
@@ -133,6 +138,9 @@ class ReportBuilder:
                 "trees_position_floor_from_scatter": int(pos_from_scatter),
                 "batches_gnss_bias_from_trees": int(treemap.drift_checked),
                 "gnss_bias_sigma_from_trees_m": _sqrt_or_none(treemap.shown_bias_var()),
+                "ovality_prior": {"along_view": ovality.along_view,
+                                  "along_view_sigma": math.sqrt(ovality.along_view_var),
+                                  "scale": ovality.scale},
             },
             "timings_s": {
                 k: {"total": self._seconds[k], "calls": self._calls[k]}
