@@ -154,7 +154,10 @@ def test_stems_more_oval_than_modelled_widen_the_fit_to_their_error():
     assert coverage > 0.93 and 0.8 < z_rms < 1.2
     assert map_prior(sums, fit_scale=False).scale == 1.0
     modelled, _ = _pass_map(np.random.default_rng(7), 0.0, 1.2, n_trees=80, half_deg=30.0)
-    assert map_prior(modelled).scale == pytest.approx(1.0, abs=0.01)
+    assert map_prior(modelled).scale == 1.0
+    untold = [replace(o, sigma_dbh_outline_cm=()) for o in _readings(np.linspace(0, 3, 12),
+                                                                     np.random.default_rng(9))]
+    assert map_prior([_sums(untold)] * 6).scale == 1.0  # readings without an outline sigma
 
 
 def test_the_view_bias_standard_error_is_its_spread_over_maps():

@@ -215,7 +215,9 @@ def map_prior(trees: Sequence[OvalitySums], fit_scale: bool = True) -> OvalityPr
 
     best = scipy.optimize.minimize_scalar(minus_log_evidence, bounds=(1.0, MAX_SCALE),
                                           method="bounded", options={"xatol": 1e-3})
-    return OvalityPrior(bias, bias_var, float(best.x))
+    # the model's unless the trees prefer a wider spread (not where they cannot tell: s = 0)
+    scale = float(best.x) if best.fun < minus_log_evidence(1.0) else 1.0
+    return OvalityPrior(bias, bias_var, scale)
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
