@@ -4,12 +4,13 @@ the map reads from its own trees, and honest coverage under RTK-float-like drift
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from edge.fusion import FusionConfig, TreeMap
-from edge.fusion.drift import DriftMoments, gm_average_factor, map_tau_s
+from edge.fusion.drift import DriftMoments, gm_average_factor, map_tau_s, unbooked_bias_var
 from edge.fusion.observation import sqrtm_psd
 from edge.fusion.synthetic import T0_NS, TrueTree, drive_by, observation
 from edge.fusion.track import Track
@@ -192,6 +193,38 @@ def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_tree
     assert len(trusted.trees()) - matched >= 20
     assert coverage < 0.4, coverage
     assert trusted.drift_checked == 0
+
+
+def test_trees_fused_before_the_drift_check_took_over_report_the_bias_they_lack():
+    """The receiver says RTK fixed while it drifts (as above): the trees seen before the map
+    could tell were fused with its 1.1 cm and, left as they are, 2 of their 17 ellipses (seeds
+    1-4) hold their stem. The map's view books them the share of the bias the trees show that
+    their readings lack (edge.fusion.drift.unbooked_bias_var): 14 of 17. The trees fused with
+    the shown bias already get nothing more."""
+    early = {True: [], False: []}
+    for seed in (1, 2, 3, 4):
+        rng = np.random.default_rng(seed)
+        trees = _strip_road(rng, 60)
+        drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
+                         reported_gnss_sigma_m=0.011)
+        checked = _fused(drive, {0: FusionConfig()})[0]
+        reported = checked.reported()
+        view = checked.view(reported)
+        xy = np.array([[t.east_m, t.north_m] for t in trees])
+        for track in reported:
+            lacked = unbooked_bias_var(track.drift, view.gnss_bias_var)
+            if not lacked:
+                assert np.array_equal(track.estimate(checked.config, view).cov_en, track.estimate(
+                    checked.config, replace(view, gnss_bias_var=None)).cov_en)
+                continue
+            for booked in (True, False):
+                est = track.estimate(checked.config,
+                                     view if booked else replace(view, gnss_bias_var=None))
+                d = np.array([est.east_m, est.north_m]) - xy[np.argmin(
+                    np.hypot(xy[:, 0] - est.east_m, xy[:, 1] - est.north_m))]
+                early[booked].append(float(d @ np.linalg.solve(est.cov_en, d)) <= CHI2_95_2DOF)
+    assert len(early[True]) >= 10
+    assert np.mean(early[False]) < 0.3 and np.mean(early[True]) > 0.7, early
 
 
 def test_drift_model_gives_honest_position_coverage_where_the_full_floor_is_too_wide(float_drive):

@@ -79,7 +79,9 @@ class FusionConfig:
         edge.fusion.drift.UNDERSTATED_FACTOR times the receiver's sigma would (a receiver that
         says RTK fixed while it drifts by decimetres), fuse the readings with the bias the trees
         show instead (TreeMap.shown_bias_var): the gates widen and the floors take it in, so a
-        stem's drifting readings stay one tree. False: the receiver's sigma is trusted.
+        stem's drifting readings stay one tree; trees fused before it took over report the
+        share of that bias their readings lack (Track.reported_floor). False: the receiver's
+        sigma is trusted.
     ovality_fit: report a tree's DBH as the mean over all view directions, its stem's ovality
         fitted from the trend of its readings with the direction they were seen from
         (edge.fusion.ovality), instead of the mean of its readings. False: the Kalman filter's

@@ -295,6 +295,17 @@ def shown_bias_var(variances: Sequence[float | None]) -> float | None:
     return float(np.median(np.array(told))) if len(told) >= MIN_TREES_FOR_DRIFT else None
 
 
+def unbooked_bias_var(moments: DriftMoments, shown_var: float | None) -> float:
+    """The per-axis GNSS-bias variance (m^2) a tree's readings lack where they were fused with
+    under 1 / UNDERSTATED_FACTOR^2 of what the map's trees show (``shown_var``; the drift
+    check fuses later readings with it, not those before it took over): the difference to
+    their mean stated one; 0 otherwise."""
+    stated = float(np.trace(moments.mean_c)) / 2.0
+    if shown_var is None or shown_var <= UNDERSTATED_FACTOR**2 * stated:
+        return 0.0
+    return shown_var - stated
+
+
 def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray, np.ndarray | None]]) -> float:
     """The map's GNSS-bias correlation time (s): the median of the informative trees' taus
     (each item: a tree's moments, its observation times (int64 ns) and the observations at each

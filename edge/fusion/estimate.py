@@ -1,13 +1,17 @@
 """What fusion reports of a tree: :class:`TreeEstimate` (one confirmed tree's estimate, the
-summary the outputs and the mesh carry) and :class:`TrackStatus` (a track's lifecycle state);
-plain data, no filter."""
+summary the outputs and the mesh carry), :class:`TrackStatus` (a track's lifecycle state) and
+:class:`MapView` (what the map's trees tell each tree's report); plain data, no filter."""
 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from edge.fusion.heading_check import HeadingEstimate
+from edge.fusion.ovality import MODEL_PRIOR, OvalityPrior
 
 
 class TrackStatus(enum.Enum):
@@ -51,3 +55,17 @@ class TreeEstimate:
         """Correlation of the east and north errors."""
         denom = np.sqrt(self.cov_en[0, 0] * self.cov_en[1, 1])
         return float(self.cov_en[0, 1] / denom) if denom > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class MapView:
+    """What the map's trees tell every tree's report (edge.fusion.treemap.TreeMap.view):
+    ``gnss_tau_s`` the GNSS bias's correlation time (s; inf: constant), ``heading`` the
+    heading bias to take off (None: none), ``ovality`` the ovality prior, and
+    ``gnss_bias_var`` the per-axis GNSS-bias variance the trees show (m^2; None: not told,
+    or ``drift_check`` off). The defaults tell nothing."""
+
+    gnss_tau_s: float = math.inf
+    heading: HeadingEstimate | None = None
+    ovality: OvalityPrior = MODEL_PRIOR
+    gnss_bias_var: float | None = None

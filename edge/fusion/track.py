@@ -39,10 +39,10 @@ import numpy as np
 
 from edge.fusion import kalman
 from edge.fusion.config import FusionConfig
-from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor
-from edge.fusion.estimate import TrackStatus, TreeEstimate
+from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor, unbooked_bias_var
+from edge.fusion.estimate import MapView, TrackStatus, TreeEstimate
 from edge.fusion.floor import FloorSums
-from edge.fusion.heading_check import REALIGN_MIN_M, HeadingEstimate, HeadingSums
+from edge.fusion.heading_check import REALIGN_MIN_M, HeadingSums
 from edge.fusion.history import History
 from edge.fusion.observation import (
     filter_noise,
@@ -216,18 +216,21 @@ class Track:
             s[:2, :2] = psd_clip(s[:2, :2] - (1.0 - k) * self.drift.mean_c)
         return s
 
-    def reported_floor(self, config: FusionConfig, gnss_tau_s: float = math.inf) -> np.ndarray:
-        """(3, 3) the systematic floor the tree is reported with: :meth:`floor`, its position
-        part with ``config.position_scatter_floor`` raised (isotropically) until its per-axis
-        variance is at least what the readings scatter beyond their random noise and the GNSS
-        drift over their times (DriftMoments.unexplained_scatter). Gating keeps :meth:`floor`."""
-        s = self.floor(gnss_tau_s)
-        if config.position_scatter_floor and self.drift is not None:
-            h = self.history
-            excess = self.drift.unexplained_scatter(h.t_ns, gnss_tau_s, h.counts)
-            add = excess - float(np.trace(s[:2, :2])) / 2.0
-            if add > 0.0:
-                s[:2, :2] += add * np.eye(2)
+    def reported_floor(self, config: FusionConfig, view: MapView | None = None) -> np.ndarray:
+        """(3, 3) the systematic floor the tree is reported with: :meth:`floor` at the ``view``'s
+        tau, plus K times the GNSS-bias variance its readings lack against the view's
+        (edge.fusion.drift.unbooked_bias_var: those fused before the drift check took over);
+        with ``config.position_scatter_floor`` its position part raised (isotropically) to what
+        the readings scatter beyond their noise and the GNSS drift over their times
+        (DriftMoments.unexplained_scatter), per axis. Gating keeps :meth:`floor`."""
+        view = view or MapView()
+        s, tau, h = self.floor(view.gnss_tau_s), view.gnss_tau_s, self.history
+        if self.drift is not None:
+            lacked = unbooked_bias_var(self.drift, view.gnss_bias_var)
+            s[:2, :2] += self.gnss_average_factor(tau) * lacked * np.eye(2)
+            if config.position_scatter_floor:
+                excess = self.drift.unexplained_scatter(h.t_ns, tau, h.counts)
+                s[:2, :2] += max(excess - float(np.trace(s[:2, :2])) / 2.0, 0.0) * np.eye(2)
         return s
 
     def dbh_floor_var(self, config: FusionConfig, var_cm2: float) -> float:
@@ -352,17 +355,15 @@ class Track:
         window_ns = int(config.tentative_window_s * _NS)
         return self.status is TrackStatus.TENTATIVE and now_ns - self.first_seen_ns > window_ns
 
-    def estimate(self, config: FusionConfig, gnss_tau_s: float = math.inf,
-                 heading: HeadingEstimate | None = None,
-                 ovality: OvalityPrior = MODEL_PRIOR) -> TreeEstimate:
-        """The reported tree: filter state with the systematic floor (:meth:`reported_floor` at
-        the map's GNSS-bias correlation time ``gnss_tau_s``, s) added to its covariance.
-        ``heading``: the heading bias to take off (edge.fusion.heading_check; None: none): the
-        position moves by what the bias turned it by less what its readings' corrections took
-        off already (so with None those are undone), and the bias's sigma enters the
-        covariance. The DBH and its sigma are :meth:`dbh_estimate`'s (``ovality``: its prior).
-        """
-        x, p, s = self.x, self._p, self.reported_floor(config, gnss_tau_s)
+    def estimate(self, config: FusionConfig, view: MapView | None = None) -> TreeEstimate:
+        """The reported tree: filter state with the systematic floor (:meth:`reported_floor`)
+        added to its covariance, as the map's trees tell (``view``; None: nothing). The view's
+        heading bias is taken off (edge.fusion.heading_check; None: none): the position moves
+        by what the bias turned it by less what its readings' corrections took off already (so
+        with None those are undone), and the bias's sigma enters the covariance. The DBH and
+        its sigma are :meth:`dbh_estimate`'s with the view's ovality prior."""
+        view = view or MapView()
+        heading, x, p, s = view.heading, self.x, self._p, self.reported_floor(config, view)
         cov = p[:2, :2] + s[:2, :2]
         east, north = float(x[0]), float(x[1])
         if self.heading is not None and self.heading.n and (heading is not None
@@ -373,7 +374,7 @@ class Track:
                 u = self.heading.mean_turn()
                 cov = cov + math.radians(heading.sigma_deg) ** 2 * np.outer(u, u)
         cov = 0.5 * (cov + cov.T)
-        dbh, dbh_var_random, dbh_var_floor = self.dbh_estimate(config, s, ovality)
+        dbh, dbh_var_random, dbh_var_floor = self.dbh_estimate(config, s, view.ovality)
         cov.setflags(write=False)
         return TreeEstimate(
             tree_id=self.track_id,

@@ -28,8 +28,8 @@ Per batch (one scan's observations):
 7. Output: the GNSS bias drifts (edge.fusion.drift): given each batch's GNSS-bias covariance,
    the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
    and each tree's floor keeps only the share of the bias its observation times do not average.
-   Where the trees show a bias far larger than that covariance (``drift_check``,
-   edge.fusion.drift_check), a batch is fused with theirs: in the gates and floors alike.
+   Where the trees show a bias far larger than that covariance (``drift_check``, drift_check.py),
+   a batch is fused with theirs (gates and floors), and earlier trees report the share they lack.
 8. Output: given each batch's antenna position, a heading bias read from the trees' readings
    is taken off them where the rig's heading sigma does not cover it (edge.fusion.heading_check).
 9. Output: a tree's DBH is its mean over all view directions, its ovality fitted (ovality.py).
@@ -51,7 +51,7 @@ from scipy.special import gammaincinv  # chi2.ppf(p, k) = 2 gammaincinv(k / 2, p
 from edge.fusion.assignment import assign
 from edge.fusion.config import FusionConfig
 from edge.fusion.drift_check import RECENT_NS, DriftStats
-from edge.fusion.estimate import TrackStatus, TreeEstimate
+from edge.fusion.estimate import MapView, TrackStatus, TreeEstimate
 from edge.fusion.grid import TrackGrid
 from edge.fusion.heading_check import (
     REFRESH_BATCHES,
@@ -67,7 +67,7 @@ from edge.fusion.observation import (
     observation_vector,
     systematic_covariance,
 )
-from edge.fusion.ovality import MODEL_PRIOR, OvalityPrior, map_prior
+from edge.fusion.ovality import MODEL_PRIOR, map_prior
 from edge.fusion.overlap import shadowed_ids
 from edge.fusion.track import Track
 from edge.measure.types import StemObservation
@@ -381,18 +381,19 @@ class TreeMap:
         return correction_of(self.reported() if reported is None else reported,
                              self.heading_sigma_deg)
 
-    def ovality_prior(self, reported: list[Track]) -> OvalityPrior:
-        """What the ``reported`` trees tell of their ovality (edge.fusion.ovality.map_prior; the
-        model's own without ``ovality_fit``, its scale without ``ovality_scale``)."""
+    def view(self, reported: list[Track]) -> MapView:
+        """What the ``reported`` trees tell each one's report: :meth:`gnss_bias_tau_s`,
+        :meth:`heading_correction`, their ovality prior (edge.fusion.ovality.map_prior, with
+        ``ovality_fit``) and :meth:`shown_bias_var` (with ``drift_check``)."""
         c, sums = self.config, [t.ovality for t in reported if t.ovality is not None]
-        return map_prior(sums, c.ovality_scale) if c.ovality_fit else MODEL_PRIOR
+        return MapView(self.gnss_bias_tau_s(), self.heading_correction(reported),
+                       map_prior(sums, c.ovality_scale) if c.ovality_fit else MODEL_PRIOR,
+                       self.shown_bias_var() if c.drift_check else None)
 
     def trees(self) -> list[TreeEstimate]:
-        """The reported trees (confirmed, not :meth:`shadowed`), in id order, with the
-        :meth:`heading_correction` taken off."""
-        tau, reported = self.gnss_bias_tau_s(), self.reported()
-        heading, ovality = self.heading_correction(reported), self.ovality_prior(reported)
-        return [t.estimate(self.config, tau, heading, ovality) for t in reported]
+        """The reported trees (confirmed, not :meth:`shadowed`), in id order, as :meth:`view`."""
+        view = self.view(reported := self.reported())
+        return [t.estimate(self.config, view) for t in reported]
 
     def __len__(self) -> int:
         """The number of reported trees (as :meth:`trees` gives)."""

@@ -1,9 +1,9 @@
 """A unit's own evidence from its tree map: the confirmed trees and the systematic share of each
 tree's position and DBH variance (what the wire's sys_pos / sys_dbh carry).
 
-Only the tree map's public state is read (``reported()``, ``gnss_bias_tau_s()``,
-``heading_correction()``, ``ovality_prior()``, ``Track.reported_floor``, ``Track.dbh_estimate``,
-``Track.estimate``), so a unit publishes exactly the trees and sigmas of its own inventory.
+Only the tree map's public state is read (``reported()``, ``view()``, ``Track.reported_floor``,
+``Track.dbh_estimate``, ``Track.estimate``), so a unit publishes exactly the trees and sigmas of
+its own inventory.
 """
 
 from __future__ import annotations
@@ -30,15 +30,15 @@ def own_evidence(tree_map: TreeMap) -> Evidence:
     trees: list[TreeEstimate] = []
     sys_pos: list[float] = []
     sys_dbh: list[float] = []
-    tau, reported = tree_map.gnss_bias_tau_s(), tree_map.reported()
-    heading, ovality = tree_map.heading_correction(reported), tree_map.ovality_prior(reported)
+    reported = tree_map.reported()
+    view = tree_map.view(reported)
     for track in reported:
-        est = track.estimate(tree_map.config, tau, heading, ovality)
-        s = track.reported_floor(tree_map.config, tau)
+        est = track.estimate(tree_map.config, view)
+        s = track.reported_floor(tree_map.config, view)
         total_pos = float(np.trace(est.cov_en))
         total_dbh = est.sigma_dbh_cm**2
         trees.append(est)
         sys_pos.append(float(np.trace(s[:2, :2])) / total_pos if total_pos > 0 else 0.0)
-        var_sys = track.dbh_estimate(tree_map.config, s, ovality)[2]
+        var_sys = track.dbh_estimate(tree_map.config, s, view.ovality)[2]
         sys_dbh.append(var_sys / total_dbh if total_dbh > 0 else 0.0)
     return Evidence(trees, sys_pos, sys_dbh)

@@ -33,6 +33,7 @@ import json
 import math
 from collections import Counter
 from collections.abc import Iterable, Mapping
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -102,14 +103,16 @@ class ReportBuilder:
             series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, tree.dbh_cm,
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
-        tau = treemap.gnss_bias_tau_s()
+        view = treemap.view(treemap.reported())
+        unscattered = replace(treemap.config, position_scatter_floor=False)
         from_scatter = pos_from_scatter = 0
         for t in treemap.reported():
-            floor, reported = t.floor(tau), t.reported_floor(treemap.config, tau)
+            floor, reported = t.floor(view.gnss_tau_s), t.reported_floor(treemap.config, view)
             from_scatter += t.dbh_floor_var(treemap.config, floor[2, 2]) > floor[2, 2]
-            pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(floor[:2, :2])
+            booked = t.reported_floor(unscattered, view)
+            pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(booked[:2, :2])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
-        ovality = treemap.ovality_prior(treemap.reported())
+        ovality = view.ovality
         report: dict[str, Any] = {
             "counts": {
                 "observations": self.observations,
