@@ -82,8 +82,9 @@ class DriftStats:
             return observations, gnss_bias_cov_en
         if not self.batches_shown:
             log.warning("the trees show a GNSS bias of %.3f m per axis against the %.3f m of "
-                        "the pose: fusing with theirs ([fusion] drift_check)",
-                        math.sqrt(shown_var), math.sqrt(stated))
+                        "the pose: fusing with theirs ([fusion] drift_check; on a straight "
+                        "pass a heading bias moves the readings alike: see report.json "
+                        "heading_check)", math.sqrt(shown_var), math.sqrt(stated))
         self.batches_shown += 1
         add = (shown_var - stated) * np.eye(2)
         shown = [replace(o, cov_en_systematic=np.asarray(o.cov_en_systematic) + add)
