@@ -34,28 +34,32 @@ def test_average_factor_is_the_mean_of_the_exponential_kernel():
     assert 0.0 < gm_average_factor(long, 10.0) < 1e-3
 
 
-def _moments(points, r=0.01**2, c=0.1**2, s=0.1**2 + 0.02**2):
-    m = DriftMoments.first(points[0], np.eye(2) * r, np.eye(2) * c, np.eye(2) * s)
-    for z in points[1:]:
-        m.add(z, np.eye(2) * r, np.eye(2) * c, np.eye(2) * s)
+def _moments(points, r=0.01**2, c=0.1**2, s=0.1**2 + 0.02**2, turns=None):
+    turns = [None] * len(points) if turns is None else turns
+    m = DriftMoments.first(points[0], np.eye(2) * r, np.eye(2) * c, np.eye(2) * s, turns[0])
+    for z, u in zip(points[1:], turns[1:], strict=True):
+        m.add(z, np.eye(2) * r, np.eye(2) * c, np.eye(2) * s, u)
     return m
 
 
-def test_moments_merge_as_if_the_observations_were_one_track_and_survive_an_array():
+def test_moments_merge_as_if_the_observations_were_one_track_at_any_heading_correction():
     rng = np.random.default_rng(4)
     a = rng.normal(0, 0.2, (30, 2)) + np.array([1000.0, -2000.0])
     b = rng.normal(0, 0.2, (20, 2)) + np.array([1000.3, -2000.1])
-    merged = _moments(a)
-    merged.merge(_moments(b))
-    whole = _moments(np.vstack([a, b]))
+    ua, ub = rng.normal(0, 10.0, (30, 2)), rng.normal(0, 10.0, (20, 2))
+    ub[::2] = 0.0  # b's even readings were fused with a correction: they keep no turn
+    turns_b = [None if k % 2 == 0 else u for k, u in enumerate(ub)]
+    merged = _moments(a, turns=ua)
+    merged.merge(_moments(b, turns=turns_b))
+    whole = _moments(np.vstack([a, b]), turns=[*ua, *turns_b])
     assert merged.n == 50
-    assert merged.scatter == pytest.approx(whole.scatter, rel=1e-9)
-    assert merged.scatter == pytest.approx(np.vstack([a, b]).var(axis=0).mean(), rel=1e-9)
     np.testing.assert_allclose(merged.mean_c, whole.mean_c)
-    back = DriftMoments.from_array(merged.to_array())
-    assert back.scatter == pytest.approx(merged.scatter) and back.n == merged.n
-    with pytest.raises(ValueError):
-        DriftMoments.from_array(np.zeros(3))
+    for yaw in (0.0, 0.01, -0.03):
+        # a reading corrected by yaw sits at z - yaw u (edge.fusion.heading_check.corrected)
+        at_yaw = np.vstack([a - yaw * ua, b - yaw * ub])
+        assert merged.scatter(yaw) == pytest.approx(whole.scatter(yaw), rel=1e-9)
+        assert merged.scatter(yaw) == pytest.approx(at_yaw.var(axis=0).mean(), rel=1e-9)
+    assert merged.scatter(0.03) != pytest.approx(merged.scatter(), rel=0.01)
 
 
 def test_a_tree_whose_scatter_is_only_noise_reads_an_infinite_tau():
@@ -77,11 +81,11 @@ def test_a_scatter_beyond_all_the_bias_could_give_reads_an_infinite_tau():
     rng = np.random.default_rng(6)
     t_ns = T0_NS + np.arange(60, dtype=np.int64) * 500_000_000
     wild = _moments(rng.normal(0, 0.25, (60, 2)))
-    assert wild.scatter > 0.1**2 + 0.01**2 and wild.informative()
+    assert wild.scatter() > 0.1**2 + 0.01**2 and wild.informative()
     assert wild.tau_s(t_ns) == math.inf
     # within what the bias can give, the same spread over a 30 s drift still reads a finite tau
     drifting = _moments(np.cumsum(rng.normal(0, 0.02, (60, 2)), axis=0))
-    assert drifting.scatter < 0.1**2
+    assert drifting.scatter() < 0.1**2
     assert math.isfinite(drifting.tau_s(t_ns))
 
 

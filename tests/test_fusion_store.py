@@ -172,40 +172,46 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
     rng = np.random.default_rng(9)
     drive = drive_by(forest(12, rng, spacing_m=1.5), rng)
     half = len(drive.batches) // 2
+    # an antenna moving east along the plot: the drift moments keep each reading's turn too
+    antenna = [np.array([0.25 * k - 10.0, -6.0]) for k in range(len(drive.batches))]
     straight = TreeMap()
-    for batch, cov in zip(drive.batches, drive.gnss_bias_cov_en, strict=True):
-        straight.update(batch, cov)
+    for batch, cov, at in zip(drive.batches, drive.gnss_bias_cov_en, antenna, strict=True):
+        straight.update(batch, cov, at)
     db = tmp_path / "map.sqlite"
     with TreeStore(db) as store:
         first = store.load()
-        for batch, cov in zip(drive.batches[:half], drive.gnss_bias_cov_en[:half], strict=True):
-            first.update(batch, cov)
+        for batch, cov, at in zip(drive.batches[:half], drive.gnss_bias_cov_en[:half],
+                                  antenna[:half], strict=True):
+            first.update(batch, cov, at)
             store.save(first)
     with TreeStore(db) as store:
         resumed = store.load()
     drifts = [t.drift for t in resumed.tracks()]
     assert drifts and all(d is not None for d in drifts)
     for a, b in zip(resumed.tracks(), first.tracks(), strict=True):
-        for field in ("anchor_en", "sum_d", "sum_dd", "sum_c"):
+        assert a.drift.sum_uu.any()
+        for field in ("anchor_en", "sum_d", "sum_dd", "sum_c", "sum_u", "sum_du", "sum_uu"):
             assert np.array_equal(getattr(a.drift, field), getattr(b.drift, field))
         assert (a.drift.n, a.drift.sum_r, a.drift.sum_other) == (
             b.drift.n,
             b.drift.sum_r,
             b.drift.sum_other,
         )
-    for batch, cov in zip(drive.batches[half:], drive.gnss_bias_cov_en[half:], strict=True):
-        resumed.update(batch, cov)
+    for batch, cov, at in zip(drive.batches[half:], drive.gnss_bias_cov_en[half:],
+                              antenna[half:], strict=True):
+        resumed.update(batch, cov, at)
     assert resumed.gnss_bias_tau_s() == straight.gnss_bias_tau_s()
     assert _csv(resumed) == _csv(straight)
     # stores of schema 1 (no drift column), 2 (no heading sums), 3 (no counts of the DBH
-    # sequence), 4 (no outline sums), 5 (no outline variances) and 6 (no ovality sums) open,
-    # upgraded; their tracks load without what they lacked, one observation to each entry of
-    # the sequence, the whole DBH floor common, the Kalman filter's DBH
-    outline = ("dbh_outline", "dbh_outline_var", "dbh_ovality")
+    # sequence), 4 (no outline sums), 5 (no outline variances), 6 (no ovality sums) and 7 (no
+    # turn sums of the drift moments) open, upgraded; their tracks load without what they
+    # lacked, one observation to each entry of the sequence, the whole DBH floor common, the
+    # Kalman filter's DBH, the drift moments' readings as fused
+    outline = ("dbh_outline", "dbh_outline_var", "dbh_ovality", "drift_turn")
     for version, dropped in (("1", ("drift", "heading", "dbh_counts", *outline)),
                              ("2", ("heading", "dbh_counts", *outline)),
                              ("3", ("dbh_counts", *outline)), ("4", outline),
-                             ("5", outline[1:]), ("6", ("dbh_ovality",))):
+                             ("5", outline[1:]), ("6", outline[2:]), ("7", ("drift_turn",))):
         old = tmp_path / f"v{version}.sqlite"
         with TreeStore(old) as store:
             store.save_all(first)
@@ -216,18 +222,22 @@ def test_drift_moments_round_trip_bit_for_bit_and_a_v1_store_upgrades(tmp_path):
         with TreeStore(old) as store:
             upgraded = store.load()
             assert [t.track_id for t in upgraded.tracks()] == [t.track_id for t in first.tracks()]
-            assert all(t.heading is None for t in upgraded.tracks())
-            assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
-                       for t in upgraded.tracks())
+            assert all((t.heading is None) == ("heading" in dropped) for t in upgraded.tracks())
+            if "dbh_counts" in dropped:
+                assert all(np.array_equal(t.history.counts, np.ones(len(t.history)))
+                           for t in upgraded.tracks())
             assert all((t.drift is None) == ("drift" in dropped) for t in upgraded.tracks())
-            assert all(not t.floor_sums.outline_var_dbh.any() for t in upgraded.tracks())
-            assert all(t.ovality is None for t in upgraded.tracks())
+            if "dbh_outline_var" in dropped:
+                assert all(not t.floor_sums.outline_var_dbh.any() for t in upgraded.tracks())
+            assert all((t.ovality is None) == ("dbh_ovality" in dropped)
+                       for t in upgraded.tracks())
+            assert all(t.drift is None or not t.drift.sum_uu.any() for t in upgraded.tracks())
             if "dbh_outline" in dropped:
                 assert all(not t.floor_sums.outline_dbh.any() for t in upgraded.tracks())
             store.save_all(upgraded)
         with sqlite3.connect(old) as con:
             assert con.execute("SELECT value FROM meta WHERE key='schema_version'"
-                               ).fetchone() == ("7",)
+                               ).fetchone() == ("8",)
 
 
 def test_outline_sums_round_trip_bit_for_bit(tmp_path):

@@ -34,24 +34,32 @@ SPEED_MPS = 1.0
 
 def _drive_by(heading_bias_deg: float, rng: np.random.Generator, *, trees: int = 12,
               sigma_m: float = 0.02, common_m: float = 0.0, first_tree: int = 0,
-              ) -> list[list[tuple]]:
+              drift_m: float = 0.0) -> list[list[tuple]]:
     """Trees 3-9 m left and right of a lane along +E, each read every 0.5 s while it is within
     10 m: per tree, its (reading, antenna (E, N) m) in time order. Every reading is turned by
     the heading bias about the antenna (on the lane, at E = v t) and given noise; ``common_m``:
     a position error common to a tree's readings (a GNSS bias, a stem shape), which the check
-    must not take for a turn."""
+    must not take for a turn; ``drift_m``: a GNSS bias drifting with time (Gauss-Markov, 10 s),
+    shared by the readings of one time."""
     yaw = -math.radians(heading_bias_deg)  # the yaw error of a heading read too high
     turn = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    drift = np.zeros((160, 2))  # one per reading time
+    if drift_m:
+        phi = math.exp(-0.5 / 10.0)
+        drift[0] = rng.normal(0.0, drift_m, 2)
+        for i in range(1, len(drift)):
+            drift[i] = phi * drift[i - 1] + math.sqrt(1 - phi**2) * rng.normal(0.0, drift_m, 2)
     out = []
     for k in range(first_tree, first_tree + trees):
         tree = np.array([4.0 + 5.0 * k, (3.0 + 0.5 * k) * (-1) ** k])
         offset = rng.normal(0.0, common_m, 2)
         readings = []
-        for t in np.arange(0.0, 80.0, 0.5):
+        for i, t in enumerate(np.arange(0.0, 80.0, 0.5)):
             antenna = np.array([SPEED_MPS * t, 0.0])
             if np.hypot(*(tree - antenna)) > 10.0:
                 continue
-            seen = antenna + turn @ (tree - antenna) + offset + rng.normal(0.0, sigma_m, 2)
+            seen = (antenna + turn @ (tree - antenna) + offset + drift[i]
+                    + rng.normal(0.0, sigma_m, 2))
             readings.append((observation(T0_NS + int(t * NS), seen[0], seen[1], 30.0,
                                          sigma_pos_random_m=sigma_m), antenna))
         out.append(readings)
@@ -234,3 +242,62 @@ def test_a_replay_takes_the_drives_heading_bias_off_and_reports_the_offset_that_
     assert abs(after["heading_bias_deg"]) < 0.1
     assert after["configured_heading_offset_deg"] == check["heading_bias_deg"]
     assert _positions(second, biased_drive).position_rmse_m < 0.04
+
+
+def test_a_heading_bias_is_no_gnss_drift_to_the_drift_check() -> None:
+    """A receiver fixed to its stated 1.1 cm and a heading 2 deg off: each stem's readings swing
+    by decimetres across the line of sight as the vehicle passes, which the drift check would
+    read as a GNSS bias the receiver understates. Read with the map's heading correction taken
+    off (edge.fusion.drift.DriftMoments keep each reading's turn), the trees show none once the
+    correction is applied: no batch after it is fused with a shown bias, and the ellipses of
+    the trees seen after it are not widened by the swing (those seen before, fused wider, stay
+    so)."""
+    scans = _scans(_drive_by(-2.0, np.random.default_rng(12)))
+    fixed = np.eye(2) * 0.011**2
+    tree_map = TreeMap()
+    checked_after, applied_ns = 0, None
+    for scan in scans:
+        applied, before = tree_map.heading_applied, tree_map.drift_checked
+        tree_map.update([o for o, _ in scan], fixed, scan[0][1])
+        checked_after += bool(applied) and tree_map.drift_checked > before
+        if applied_ns is None and tree_map.heading_applied:
+            applied_ns = scan[0][0].t_ns
+    assert math.degrees(-tree_map.heading_applied) == pytest.approx(-2.0, abs=0.1)
+    assert tree_map.drift_checked > 0 and checked_after == 0
+    shown = tree_map.shown_bias_var()
+    assert shown is not None and shown < 9 * 0.011**2
+    # as fused, the same moments show the swing as a bias of several centimetres
+    as_fused = [t.drift.drift_variance(t.history.t_ns, tree_map.config.gate_tau_prior_s,
+                                      t.history.counts) for t in tree_map.reported()]
+    assert np.median([v for v in as_fused if v is not None]) > 9 * 0.011**2
+    trees = tree_map.trees()
+    assert len(trees) == len(TRUE)
+    later = [t for t, track in zip(trees, tree_map.reported(), strict=True)
+             if track.first_seen_ns > applied_ns]
+    assert len(later) >= 3
+    assert max(math.sqrt(np.trace(t.cov_en) / 2) for t in later) < 0.03
+    d = [np.array([t.east_m, t.north_m]) - min(TRUE, key=lambda p, t=t: np.hypot(
+        p[0] - t.east_m, p[1] - t.north_m)) for t in trees]
+    inside = [float(v @ np.linalg.solve(t.cov_en, v)) <= 5.991 for v, t in zip(d, trees,
+                                                                              strict=True)]
+    assert sum(inside) >= 11
+
+
+def test_where_a_correction_leaves_the_trees_drifting_their_scatter_is_read_as_fused() -> None:
+    """The same drive, the receiver still saying 1.1 cm but drifting by 15 cm (10 s): a
+    correction read from these trees takes some of the drift with it, and with it taken off
+    they still show far more than the receiver says, so the scatter is read as fused and the
+    drift check keeps fusing with what they show. Without the drift (above) the correction is
+    what brings the trees within the receiver's sigma, and the scatter is read with it."""
+    fixed = np.eye(2) * 0.011**2
+    maps = {}
+    for drift_m in (0.0, 0.15):
+        tree_map = TreeMap()
+        for scan in _scans(_drive_by(-2.0, np.random.default_rng(12), drift_m=drift_m)):
+            tree_map.update([o for o, _ in scan], fixed, scan[0][1])
+        maps[drift_m] = tree_map
+    clean, drifting = maps[0.0], maps[0.15]
+    assert clean.heading_applied and clean.scatter_yaw() == clean.heading_applied
+    assert drifting.heading_applied and drifting.scatter_yaw() == 0.0
+    assert drifting.shown_bias_var() > 9 * 0.011**2
+    assert drifting.drift_checked > clean.drift_checked

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -122,10 +122,15 @@ class DriftMoments:
     """Running moments of one tree's observations for the drift model (equal weights).
 
     anchor_en: the first observation (m), the origin of the sums (no cancellation far from the
-    site origin); n: observations; sum_d, sum_dd: sums of d = z - anchor (m) and of d d^T (m^2);
-    sum_r: sum of the per-axis random variances (m^2); sum_c: sum of the (2, 2) GNSS-bias
-    covariances (m^2); sum_other: sum of the per-axis systematic variances other than the GNSS
-    bias (m^2)."""
+    site origin); n: observations; sum_d, sum_dd: sums of d = z - anchor (m) and of d d^T (m^2),
+    the positions as fused; sum_r: sum of the per-axis random variances (m^2); sum_c: sum of
+    the (2, 2) GNSS-bias covariances (m^2); sum_other: sum of the per-axis systematic variances
+    other than the GNSS bias (m^2); sum_u, sum_du, sum_uu: over the readings fused without a
+    heading correction (edge.fusion.heading_check), sums of their turn u = J (z - antenna)
+    (m), of d u^T and of u u^T, so the scatter can be read as if those had been fused with a
+    correction yaw too (at z - yaw u; ``yaw_rad`` below, rad; 0: as fused). A heading bias
+    moves a stem's readings across the line of sight as the vehicle passes, which is no GNSS
+    drift: read at the map's correction, the scatter leaves it out."""
 
     anchor_en: np.ndarray
     n: int
@@ -134,22 +139,26 @@ class DriftMoments:
     sum_r: float
     sum_c: np.ndarray
     sum_other: float
-
-    SIZE = 14
+    sum_u: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    sum_du: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    sum_uu: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
 
     @classmethod
     def first(
-        cls, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray
+        cls, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray,
+        u_en: np.ndarray | None = None,
     ) -> DriftMoments:
-        """The moments of one observation at z_en with random r_cov, GNSS-bias c_cov and total
-        systematic s_cov (each (2, 2), m^2)."""
+        """The moments of one observation at z_en (as fused) with random r_cov, GNSS-bias c_cov
+        and total systematic s_cov (each (2, 2), m^2) and turn u_en (m; None: no antenna, or
+        fused with a heading correction)."""
         m = cls(np.asarray(z_en, float)[:2].copy(), 0, np.zeros(2), np.zeros((2, 2)), 0.0,
                 np.zeros((2, 2)), 0.0)
-        m.add(z_en, r_cov, c_cov, s_cov)
+        m.add(z_en, r_cov, c_cov, s_cov, u_en)
         return m
 
     def add(
-        self, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray
+        self, z_en: np.ndarray, r_cov: np.ndarray, c_cov: np.ndarray, s_cov: np.ndarray,
+        u_en: np.ndarray | None = None,
     ) -> None:
         """Add one observation (arguments as for :meth:`first`)."""
         d = np.asarray(z_en, float)[:2] - self.anchor_en
@@ -157,6 +166,11 @@ class DriftMoments:
         self.n += 1
         self.sum_d = self.sum_d + d
         self.sum_dd = self.sum_dd + np.outer(d, d)
+        if u_en is not None:
+            u = np.asarray(u_en, float)[:2]
+            self.sum_u = self.sum_u + u
+            self.sum_du = self.sum_du + np.outer(d, u)
+            self.sum_uu = self.sum_uu + np.outer(u, u)
         self.sum_r += float(np.trace(r_cov)) / 2.0
         self.sum_c = self.sum_c + c
         self.sum_other += max(float(np.trace(s_cov) - np.trace(c)) / 2.0, 0.0)
@@ -171,6 +185,9 @@ class DriftMoments:
             + np.outer(other.sum_d, shift)
             + other.n * np.outer(shift, shift)
         )
+        self.sum_du = self.sum_du + other.sum_du + np.outer(shift, other.sum_u)
+        self.sum_u = self.sum_u + other.sum_u
+        self.sum_uu = self.sum_uu + other.sum_uu
         self.sum_d = self.sum_d + other.sum_d + other.n * shift
         self.n += other.n
         self.sum_r += other.sum_r
@@ -183,13 +200,18 @@ class DriftMoments:
         """(2, 2) mean GNSS-bias covariance of the observations, m^2."""
         return self.sum_c / max(self.n, 1)
 
-    @property
-    def scatter(self) -> float:
-        """Per-axis variance of the observations about their mean, m^2."""
+    def scatter(self, yaw_rad: float = 0.0) -> float:
+        """Per-axis variance of the observations about their mean, m^2 (corrected by
+        ``yaw_rad``: d - yaw u)."""
         if self.n < 2:
             return 0.0
-        mean = self.sum_d / self.n
-        cov = self.sum_dd / self.n - np.outer(mean, mean)
+        sum_d, sum_dd = self.sum_d, self.sum_dd
+        if yaw_rad:
+            sum_d = sum_d - yaw_rad * self.sum_u
+            sum_dd = (sum_dd - yaw_rad * (self.sum_du + self.sum_du.T)
+                      + yaw_rad * yaw_rad * self.sum_uu)
+        mean = sum_d / self.n
+        cov = sum_dd / self.n - np.outer(mean, mean)
         return max(float(np.trace(cov)) / 2.0, 0.0)
 
     def informative(self) -> bool:
@@ -201,46 +223,47 @@ class DriftMoments:
         return c > 0.0 and c >= self.sum_other / self.n
 
     def unexplained_scatter(self, t_ns: np.ndarray, tau_s: float,
-                            counts: np.ndarray | None = None) -> float:
+                            counts: np.ndarray | None = None, yaw_rad: float = 0.0) -> float:
         """Per-axis variance (m^2) of the observations about their mean beyond what their random
         noise and the GNSS bias's drift over their times (at correlation time ``tau_s``, s)
         explain: scatter - r (1 - 1/n) - c (1 - K(tau)), at least 0; 0 below MIN_OBS_FOR_TAU
-        observations. ``t_ns``, ``counts``: as for :meth:`tau_s`."""
+        observations. ``t_ns``, ``counts``, ``yaw_rad``: as for :meth:`tau_s`."""
         if self.n < MIN_OBS_FOR_TAU:
             return 0.0
         k = 1.0 if not math.isfinite(tau_s) else float(gm_average_factor(t_ns, tau_s, counts))
-        c, excess = self._bias_and_excess()
+        c, excess = self._bias_and_excess(yaw_rad)
         return max(0.0, excess - c * (1.0 - k))
 
     def drift_variance(self, t_ns: np.ndarray, tau_s: float,
-                       counts: np.ndarray | None = None) -> float | None:
+                       counts: np.ndarray | None = None, yaw_rad: float = 0.0) -> float | None:
         """The per-axis variance (m^2) of a GNSS bias of correlation time ``tau_s`` (s, finite)
         that makes these observations scatter as they do beyond their random noise and all
         their other systematic parts (those taken as varying from reading to reading: the low
         side): (excess - other) / (1 - K(tau)), whatever the receiver's sigma says. None below
         MIN_OBS_FOR_TAU observations, or where 1 - K < MIN_DRIFT_SHARE (times too close
-        together to show the drift). ``t_ns``, ``counts``: as for :meth:`tau_s`."""
+        together to show the drift). ``t_ns``, ``counts``, ``yaw_rad``: as for :meth:`tau_s`."""
         if self.n < MIN_OBS_FOR_TAU:
             return None
         share = 1.0 - float(gm_average_factor(t_ns, tau_s, counts))
         if share < MIN_DRIFT_SHARE:
             return None
-        return max(0.0, self._bias_and_excess()[1] - self.sum_other / self.n) / share
+        return max(0.0, self._bias_and_excess(yaw_rad)[1] - self.sum_other / self.n) / share
 
-    def _bias_and_excess(self) -> tuple[float, float]:
+    def _bias_and_excess(self, yaw_rad: float = 0.0) -> tuple[float, float]:
         """(c, the scatter beyond the random noise, scatter - r (1 - 1/n)), per axis, m^2."""
         c = float(np.trace(self.mean_c)) / 2.0
-        return c, self.scatter - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
+        return c, self.scatter(yaw_rad) - (self.sum_r / self.n) * (1.0 - 1.0 / self.n)
 
-    def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None) -> float:
+    def tau_s(self, t_ns: np.ndarray, counts: np.ndarray | None = None,
+              yaw_rad: float = 0.0) -> float:
         """This tree's correlation time (s): the tau whose predicted scatter c (1 - K) + r (1 -
         1/n) matches the observed one. inf when the scatter is within the random noise, and
         also when it exceeds all the GNSS bias could give: then the receiver's sigma or the
         other terms are too small, not the drift fast, and reading it as the shortest tau
         would average away the very bias the scatter shows is larger. ``t_ns``: the
         observation times, or the times of entries of ``counts`` observations each
-        (edge.fusion.history)."""
-        c, excess = self._bias_and_excess()
+        (edge.fusion.history); ``yaw_rad``: the heading correction the scatter is read at."""
+        c, excess = self._bias_and_excess(yaw_rad)
         if c <= 0.0 or excess <= 0.0:
             return math.inf
         # c (1 - K(tau)) decreases with tau: the last grid tau whose prediction reaches the
@@ -260,31 +283,6 @@ class DriftMoments:
             fine = last_above(np.arange(i + 1, nxt))
             i = i if fine is None else fine
         return math.inf if i == TAU_GRID_S.size - 1 else float(TAU_GRID_S[i])
-
-    # -- persistence ----------------------------------------------------------------------------
-    def to_array(self) -> np.ndarray:
-        """A float64 vector of SIZE values (for a store)."""
-        return np.concatenate(
-            [
-                self.anchor_en,
-                [float(self.n)],
-                self.sum_d,
-                self.sum_dd.ravel()[[0, 1, 3]],
-                [self.sum_r],
-                self.sum_c.ravel()[[0, 1, 3]],
-                [self.sum_other],
-                [0.0],
-            ]
-        ).astype(np.float64)
-
-    @classmethod
-    def from_array(cls, a: np.ndarray) -> DriftMoments:
-        a = np.asarray(a, dtype=np.float64)
-        if a.shape != (cls.SIZE,):
-            raise ValueError(f"drift moments need {cls.SIZE} values, got shape {a.shape}")
-        dd = np.array([[a[5], a[6]], [a[6], a[7]]])
-        c = np.array([[a[9], a[10]], [a[10], a[11]]])
-        return cls(a[0:2].copy(), int(a[2]), a[3:5].copy(), dd, float(a[8]), c, float(a[12]))
 
 
 def shown_bias_var(variances: Sequence[float | None]) -> float | None:
@@ -306,11 +304,13 @@ def unbooked_bias_var(moments: DriftMoments, shown_var: float | None) -> float:
     return shown_var - stated
 
 
-def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray, np.ndarray | None]]) -> float:
+def map_tau_s(items: Sequence[tuple[DriftMoments, np.ndarray, np.ndarray | None]],
+              yaw_rad: float = 0.0) -> float:
     """The map's GNSS-bias correlation time (s): the median of the informative trees' taus
     (each item: a tree's moments, its observation times (int64 ns) and the observations at each
-    time, None for one each: :meth:`DriftMoments.tau_s`); inf with none."""
-    taus = [m.tau_s(t, c) for m, t, c in items if m.informative()]
+    time, None for one each: :meth:`DriftMoments.tau_s`, read at the heading correction
+    ``yaw_rad``); inf with none."""
+    taus = [m.tau_s(t, c, yaw_rad) for m, t, c in items if m.informative()]
     if not taus:
         return math.inf
     return float(np.median(np.array(taus)))

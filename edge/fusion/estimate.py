@@ -63,9 +63,11 @@ class MapView:
     ``gnss_tau_s`` the GNSS bias's correlation time (s; inf: constant), ``heading`` the
     heading bias to take off (None: none), ``ovality`` the ovality prior, and
     ``gnss_bias_var`` the per-axis GNSS-bias variance the trees show (m^2; None: not told,
-    or ``drift_check`` off). The defaults tell nothing."""
+    or ``drift_check`` off), ``scatter_yaw_rad`` the heading correction the readings' scatter
+    is read at (TreeMap.scatter_yaw; 0: as fused). The defaults tell nothing."""
 
     gnss_tau_s: float = math.inf
     heading: HeadingEstimate | None = None
     ovality: OvalityPrior = MODEL_PRIOR
     gnss_bias_var: float | None = None
+    scatter_yaw_rad: float = 0.0

@@ -76,7 +76,7 @@ class HeadingSums:
             return
         if not np.isfinite(w).all():
             return
-        m, u = _read(obs, antenna_en, yaw_rad)
+        m, u = as_read(obs, antenna_en, yaw_rad)
         rel = m - self.ref
         wu = w @ u
         self.n += 1
@@ -144,7 +144,7 @@ def corrected(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float) -> S
     return replace(obs, east_m=float(m[0] - shift[0]), north_m=float(m[1] - shift[1]))
 
 
-def _read(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float
+def as_read(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float
           ) -> tuple[np.ndarray, np.ndarray]:
     """The reading as read (before :func:`corrected` took ``yaw_rad`` off) and its u, (2,) m
     each: m - a = (I + yaw J) (m' - a) / (1 + yaw^2) inverts m' - a = (I - yaw J) (m - a)."""

@@ -37,10 +37,12 @@ from edge.fusion.treemap import TreeMap
 #: what each schema added to the one before (schema k + 1 ran the first k): a store of an
 #: older schema is upgraded in place by the rest (1: no drift moments, 2: no heading sums, 3: no
 #: observation counts of the DBH sequence, 4: no outline sums, 5: no outline variances, 6: no
-#: ovality sums; missing moments and sums load as None, missing counts as one observation per
-#: entry, missing outline sums as zeros: the whole systematic DBH sigma common, as those schemas
-#: fused it; missing outline variances as zeros: no outline scatter expected in the scatter
-#: floor; missing ovality sums as None: the Kalman filter's DBH, as those schemas reported it)
+#: ovality sums, 7: no turn sums of the drift moments; missing moments and sums load as None,
+#: missing counts as one observation per entry, missing outline sums as zeros: the whole
+#: systematic DBH sigma common, as those schemas fused it; missing outline variances as zeros:
+#: no outline scatter expected in the scatter floor; missing ovality sums as None: the Kalman
+#: filter's DBH, as those schemas reported it; missing turn sums as zeros: the drift moments'
+#: readings as they were fused, whatever heading correction they came with)
 _MIGRATIONS = (
     "ALTER TABLE tracks ADD COLUMN drift BLOB",
     "ALTER TABLE tracks ADD COLUMN heading BLOB",
@@ -48,6 +50,7 @@ _MIGRATIONS = (
     "ALTER TABLE tracks ADD COLUMN dbh_outline BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_outline_var BLOB",
     "ALTER TABLE tracks ADD COLUMN dbh_ovality BLOB",
+    "ALTER TABLE tracks ADD COLUMN drift_turn BLOB",
 )
 SCHEMA_VERSION = str(len(_MIGRATIONS) + 1)
 _UPGRADES = {str(k + 1): _MIGRATIONS[k:] for k in range(len(_MIGRATIONS))}
@@ -76,7 +79,8 @@ CREATE TABLE IF NOT EXISTS tracks (
     dbh_counts BLOB,
     dbh_outline BLOB,
     dbh_outline_var BLOB,
-    dbh_ovality BLOB
+    dbh_ovality BLOB,
+    drift_turn BLOB
 );
 CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 """
@@ -84,9 +88,9 @@ CREATE TABLE IF NOT EXISTS log (seq INTEGER PRIMARY KEY, entry TEXT NOT NULL);
 _COLUMNS = (
     "id, status, n_obs, first_seen_ns, last_seen_ns, x, p, sys_w_pos, sys_sum_pos, sys_w_dbh, "
     "sys_sum_dbh, dbh_t, dbh_values, dbh_sigmas, based_on, units, drift, heading, dbh_counts, "
-    "dbh_outline, dbh_outline_var, dbh_ovality"
+    "dbh_outline, dbh_outline_var, dbh_ovality, drift_turn"
 )
-_N_COLUMNS = 22
+_N_COLUMNS = 23
 
 
 class StoreError(InputError):
@@ -122,6 +126,8 @@ def _row(track: Track) -> tuple:
         _f64(track.floor_sums.outline_dbh.view(np.float64)),  # (real, imag) pairs
         _f64(track.floor_sums.outline_var_dbh),
         None if track.ovality is None else _f64(track.ovality.to_array()),
+        None if track.drift is None else _f64(np.concatenate(
+            [track.drift.sum_u, track.drift.sum_du.ravel(), track.drift.sum_uu.ravel()])),
     )
 
 
@@ -135,12 +141,16 @@ def _drift_bytes(m: DriftMoments) -> bytes:
     )
 
 
-def _drift(blob: bytes | None) -> DriftMoments | None:
+def _drift(blob: bytes | None, turn: bytes | None = None) -> DriftMoments | None:
+    """The drift moments of a ``drift`` blob and its ``drift_turn`` sums (None: zeros)."""
     if blob is None:
         return None
     a = np.frombuffer(blob, dtype="<f8")
     if a.shape != (15,):
         raise ValueError(f"drift moments need 15 values, got {a.size}")
+    u = np.zeros(10) if turn is None else np.frombuffer(turn, dtype="<f8")
+    if u.shape != (10,):
+        raise ValueError(f"drift turn sums need 10 values, got {u.size}")
     return DriftMoments(
         a[0:2].copy(),
         int(a[2]),
@@ -149,6 +159,9 @@ def _drift(blob: bytes | None) -> DriftMoments | None:
         float(a[9]),
         a[10:14].reshape(2, 2).copy(),
         float(a[14]),
+        u[0:2].copy(),
+        u[2:6].reshape(2, 2).copy(),
+        u[6:10].reshape(2, 2).copy(),
     )
 
 
@@ -176,6 +189,7 @@ def _track(row: tuple) -> Track:
         outline,
         outline_var,
         ovality,
+        drift_turn,
     ) = row
     floor_sums = FloorSums(float(w_pos), np.frombuffer(s_pos, dtype="<f8").reshape(2, 2).copy(),
                            float(w_dbh), float(s_dbh))
@@ -197,7 +211,7 @@ def _track(row: tuple) -> Track:
                         None if counts is None else np.frombuffer(counts, dtype="<f8")),
         based_on=tuple(json.loads(based)),
         units=tuple(json.loads(units)),
-        drift=_drift(drift),
+        drift=_drift(drift, drift_turn),
         heading=None if heading is None else HeadingSums.from_array(
             np.frombuffer(heading, dtype="<f8")),
         ovality=None if ovality is None else OvalitySums.from_array(
@@ -258,6 +272,8 @@ class TreeStore:
             batches=int(meta.get("batches", "0")),
             clock_ns=int(clock) if clock not in (None, "") else None,
             heading_applied=float(meta.get("heading_applied", "0.0")),
+            stated_gnss_var=None if meta.get("stated_gnss_var", "None") == "None"
+            else float(meta["stated_gnss_var"]),
         )
         return treemap
 
@@ -317,6 +333,7 @@ class TreeStore:
             "batches": str(treemap.batches),
             "clock_ns": "" if treemap.clock_ns is None else str(treemap.clock_ns),
             "heading_applied": repr(treemap.heading_applied),
+            "stated_gnss_var": repr(treemap.stated_gnss_var),
             "config": json.dumps(asdict(treemap.config), sort_keys=True),
         }
         if cursor is not None:

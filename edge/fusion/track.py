@@ -42,7 +42,7 @@ from edge.fusion.config import FusionConfig
 from edge.fusion.drift import DriftMoments, gm_average_factor, gm_cross_factor, unbooked_bias_var
 from edge.fusion.estimate import MapView, TrackStatus, TreeEstimate
 from edge.fusion.floor import FloorSums
-from edge.fusion.heading_check import REALIGN_MIN_M, HeadingSums
+from edge.fusion.heading_check import REALIGN_MIN_M, HeadingSums, as_read
 from edge.fusion.history import History
 from edge.fusion.observation import (
     filter_noise,
@@ -127,8 +127,8 @@ class Track:
         floor_sums.add(obs, r, s)
         drift = None
         if gnss_bias_cov_en is not None:
-            drift = DriftMoments.first(observation_vector(obs), r[:2, :2],
-                                       np.asarray(gnss_bias_cov_en, float), s[:2, :2])
+            drift = DriftMoments.first(*_drift_reading(obs, antenna_en, yaw_rad, r, s,
+                                                       gnss_bias_cov_en))
         return cls(
             track_id,
             observation_vector(obs),
@@ -221,15 +221,17 @@ class Track:
         tau, plus K times the GNSS-bias variance its readings lack against the view's
         (edge.fusion.drift.unbooked_bias_var: those fused before the drift check took over);
         with ``config.position_scatter_floor`` its position part raised (isotropically) to what
-        the readings scatter beyond their noise and the GNSS drift over their times
-        (DriftMoments.unexplained_scatter), per axis. Gating keeps :meth:`floor`."""
+        the readings (read at the view's ``scatter_yaw_rad``) scatter beyond their noise and
+        the GNSS drift over their times (DriftMoments.unexplained_scatter), per axis. Gating
+        keeps :meth:`floor`."""
         view = view or MapView()
         s, tau, h = self.floor(view.gnss_tau_s), view.gnss_tau_s, self.history
         if self.drift is not None:
             lacked = unbooked_bias_var(self.drift, view.gnss_bias_var)
             s[:2, :2] += self.gnss_average_factor(tau) * lacked * np.eye(2)
             if config.position_scatter_floor:
-                excess = self.drift.unexplained_scatter(h.t_ns, tau, h.counts)
+                excess = self.drift.unexplained_scatter(h.t_ns, tau, h.counts,
+                                                        view.scatter_yaw_rad)
                 s[:2, :2] += max(excess - float(np.trace(s[:2, :2])) / 2.0, 0.0) * np.eye(2)
         return s
 
@@ -287,8 +289,8 @@ class Track:
             if gnss_bias_cov_en is None:
                 self.drift = None  # an observation of unknown GNSS bias: back to the full floor
             else:
-                self.drift.add(observation_vector(obs), r[:2, :2],
-                               np.asarray(gnss_bias_cov_en, float), s[:2, :2])
+                self.drift.add(*_drift_reading(obs, antenna_en, yaw_rad, r, s,
+                                               gnss_bias_cov_en))
         if antenna_en is not None:
             if self.heading is None:
                 self.heading = HeadingSums.first(obs, antenna_en, yaw_rad)
@@ -397,3 +399,15 @@ def _tokens(based_on: str, source: str) -> tuple[str, ...]:
     if source:
         parts.add(source)
     return tuple(sorted(parts))
+
+
+def _drift_reading(obs: StemObservation, antenna_en: np.ndarray | None, yaw_rad: float,
+                   r: np.ndarray, s: np.ndarray, gnss_bias_cov_en: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """DriftMoments.add's arguments for ``obs`` (fused with the heading correction ``yaw_rad``
+    at the antenna ``antenna_en``; None: unknown): its position as fused, its turn where it
+    was fused without a correction (else None), its random ``r`` and systematic ``s`` (3, 3)
+    covariances' position parts, the GNSS-bias covariance."""
+    c = np.asarray(gnss_bias_cov_en, float)
+    u = None if antenna_en is None or yaw_rad else as_read(obs, antenna_en, 0.0)[1]
+    return observation_vector(obs), r[:2, :2], c, s[:2, :2], u

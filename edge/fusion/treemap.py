@@ -29,7 +29,8 @@ Per batch (one scan's observations):
    the map reads the bias's correlation time from its own trees (:meth:`TreeMap.gnss_bias_tau_s`)
    and each tree's floor keeps only the share of the bias its observation times do not average.
    Where the trees show a bias far larger than that covariance (``drift_check``, drift_check.py),
-   a batch is fused with theirs (gates and floors), and earlier trees report the share they lack.
+   a batch is fused with theirs (gates and floors), and earlier trees report the share they lack;
+   their scatter is read with step 8's correction where that is what explains it.
 8. Output: given each batch's antenna position, a heading bias read from the trees' readings
    is taken off them where the rig's heading sigma does not cover it (edge.fusion.heading_check).
 9. Output: a tree's DBH is its mean over all view directions, its ovality fitted (ovality.py).
@@ -100,6 +101,9 @@ class TreeMap:
         self.heading_sigma_deg: float | None = 0.2
         #: the yaw error (rad) taken off each batch's readings before they are fused (state)
         self.heading_applied = 0.0
+        #: the per-axis GNSS-bias variance (m^2) the last batch's pose stated (state; None:
+        #: none given), for :meth:`scatter_yaw`
+        self.stated_gnss_var: float | None = None
         #: observations skipped as unusable, by reason (see :func:`invalid_reason`)
         self.skipped: Counter[str] = Counter()
         self._dirty: set[int] = set()
@@ -119,7 +123,8 @@ class TreeMap:
         return self._tracks[track_id]
 
     def restore(self, tracks: Iterable[Track], *, next_id: int, batches: int,
-                clock_ns: int | None, heading_applied: float = 0.0) -> None:
+                clock_ns: int | None, heading_applied: float = 0.0,
+                stated_gnss_var: float | None = None) -> None:
         """Replace the state with stored tracks and counters."""
         self._tracks, self._tentative, self._grid = {}, set(), TrackGrid(GRID_CELL_M)
         self._drift.clear()
@@ -129,7 +134,7 @@ class TreeMap:
             if track.status is TrackStatus.TENTATIVE:
                 self._tentative.add(track.track_id)
         self.next_id, self.batches, self.clock_ns = next_id, batches, clock_ns
-        self.heading_applied = heading_applied
+        self.heading_applied, self.stated_gnss_var = heading_applied, stated_gnss_var
         self._dirty.clear()
         self._removed.clear()
 
@@ -163,9 +168,11 @@ class TreeMap:
             if not np.isfinite(gnss_bias_cov_en).all():
                 self.skipped["non_finite_gnss_bias"] += 1
                 gnss_bias_cov_en = None
-            elif self.config.drift_check:
-                observations, gnss_bias_cov_en = self._drift.as_shown(
-                    observations, gnss_bias_cov_en, self.shown_bias_var())
+            else:
+                self.stated_gnss_var = float(np.trace(gnss_bias_cov_en)) / 2.0
+                if self.config.drift_check:
+                    observations, gnss_bias_cov_en = self._drift.as_shown(
+                        observations, gnss_bias_cov_en, self.shown_bias_var())
         touched: set[int] = set()
         # the trees a changed correction moved: their duplicates (split while the readings were
         # fused with another correction) can be merged now
@@ -337,8 +344,9 @@ class TreeMap:
 
     def gnss_bias_tau_s(self) -> float:
         """The GNSS bias's correlation time (s) read from the confirmed trees' scatter
-        (:func:`edge.fusion.drift.map_tau_s`); inf when no tree tells (then K = 1)."""
-        return self._drift.tau_s(self._drift_tracks())
+        (:func:`edge.fusion.drift.map_tau_s`, read at :meth:`scatter_yaw`); inf when no tree
+        tells (then K = 1)."""
+        return self._drift.tau_s(self._drift_tracks(), self.scatter_yaw())
 
     @property
     def drift_checked(self) -> int:
@@ -351,7 +359,19 @@ class TreeMap:
         few tell."""
         if self.clock_ns is None:
             return None
-        return self._drift.bias_var(self._drift_tracks(self.clock_ns - RECENT_NS))
+        return self._drift.bias_var(self._drift_tracks(self.clock_ns - RECENT_NS),
+                                    self.scatter_yaw())
+
+    def scatter_yaw(self, yaw_rad: float | None = None) -> float:
+        """The heading correction (rad) the trees' scatter is read at
+        (edge.fusion.drift_check.DriftStats.scatter_yaw over the confirmed trees seen in the
+        last minute): ``yaw_rad`` (None: :attr:`heading_applied`) where it is what brings them
+        within the receiver's stated sigma, else 0."""
+        yaw = self.heading_applied if yaw_rad is None else yaw_rad
+        if not yaw or self.clock_ns is None:
+            return 0.0
+        return self._drift.scatter_yaw(self._drift_tracks(self.clock_ns - RECENT_NS), yaw,
+                                       self.stated_gnss_var)
 
     def shadowed(self) -> list[int]:
         """Ids of confirmed tracks not reported: each lies inside the stem of a confirmed
@@ -384,11 +404,14 @@ class TreeMap:
     def view(self, reported: list[Track]) -> MapView:
         """What the ``reported`` trees tell each one's report: :meth:`gnss_bias_tau_s`,
         :meth:`heading_correction`, their ovality prior (edge.fusion.ovality.map_prior, with
-        ``ovality_fit``) and :meth:`shown_bias_var` (with ``drift_check``)."""
+        ``ovality_fit``), :meth:`shown_bias_var` (with ``drift_check``) and the
+        :meth:`scatter_yaw` of the heading correction."""
         c, sums = self.config, [t.ovality for t in reported if t.ovality is not None]
-        return MapView(self.gnss_bias_tau_s(), self.heading_correction(reported),
+        heading = self.heading_correction(reported)
+        return MapView(self.gnss_bias_tau_s(), heading,
                        map_prior(sums, c.ovality_scale) if c.ovality_fit else MODEL_PRIOR,
-                       self.shown_bias_var() if c.drift_check else None)
+                       self.shown_bias_var() if c.drift_check else None,
+                       self.scatter_yaw(0.0 if heading is None else heading.yaw_rad))
 
     def trees(self) -> list[TreeEstimate]:
         """The reported trees (confirmed, not :meth:`shadowed`), in id order, as :meth:`view`."""
