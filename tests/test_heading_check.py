@@ -248,10 +248,10 @@ def test_a_heading_bias_is_no_gnss_drift_to_the_drift_check() -> None:
     """A receiver fixed to its stated 1.1 cm and a heading 2 deg off: each stem's readings swing
     by decimetres across the line of sight as the vehicle passes, which the drift check would
     read as a GNSS bias the receiver understates. Read with the map's heading correction taken
-    off (edge.fusion.drift.DriftMoments keep each reading's turn), the trees show none once the
-    correction is applied: no batch after it is fused with a shown bias, and the ellipses of
-    the trees seen after it are not widened by the swing (those seen before, fused wider, stay
-    so)."""
+    off the readings fused before it too (edge.fusion.drift.DriftMoments keep their turns;
+    TreeMap.scatter_yaw), the trees show none once it is applied: no batch after it is fused
+    with a shown bias, and the ellipses of the trees seen after it are not widened by the
+    swing (those seen before, fused wider, stay so)."""
     scans = _scans(_drive_by(-2.0, np.random.default_rng(12)))
     fixed = np.eye(2) * 0.011**2
     tree_map = TreeMap()
@@ -268,7 +268,7 @@ def test_a_heading_bias_is_no_gnss_drift_to_the_drift_check() -> None:
     assert shown is not None and shown < 9 * 0.011**2
     # as fused, the same moments show the swing as a bias of several centimetres
     as_fused = [t.drift.drift_variance(t.history.t_ns, tree_map.config.gate_tau_prior_s,
-                                      t.history.counts) for t in tree_map.reported()]
+                                       t.history.counts) for t in tree_map.reported()]
     assert np.median([v for v in as_fused if v is not None]) > 9 * 0.011**2
     trees = tree_map.trees()
     assert len(trees) == len(TRUE)
