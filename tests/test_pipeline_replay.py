@@ -35,6 +35,9 @@ def test_replay_writes_the_outputs_deterministically(recording, tmp_path) -> Non
     assert report["counts"]["trees_confirmed"] == len(rows)
     assert report["pipeline"]["gnss"]["fixes"] > 100
     assert "lidar" in report["uncertainty_budget"]["observation_dbh_sigma_cm_rms"]
+    # the simulated VLP-16 is as noisy as its rig.toml says: the fits' residuals tell so
+    noise = report["lidar_noise_check"]
+    assert noise["readings"] > 0 and not noise["quieter_than_stated"]
     effective = parse_config((a / "config.toml").read_text())
     assert effective.fusion.unit_id == "unit-7"
 
