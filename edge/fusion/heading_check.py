@@ -145,7 +145,7 @@ def corrected(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float) -> S
 
 
 def as_read(obs: StemObservation, antenna_en: np.ndarray, yaw_rad: float
-          ) -> tuple[np.ndarray, np.ndarray]:
+            ) -> tuple[np.ndarray, np.ndarray]:
     """The reading as read (before :func:`corrected` took ``yaw_rad`` off) and its u, (2,) m
     each: m - a = (I + yaw J) (m' - a) / (1 + yaw^2) inverts m' - a = (I - yaw J) (m - a)."""
     a = np.asarray(antenna_en, float)[:2]
