@@ -359,8 +359,9 @@ class TreeMap:
         few tell."""
         if self.clock_ns is None:
             return None
-        return self._drift.bias_var(self._drift_tracks(self.clock_ns - RECENT_NS),
-                                    self.scatter_yaw())
+        recent = self._drift_tracks(self.clock_ns - RECENT_NS)
+        return self._drift.bias_var(recent, self._drift.scatter_yaw(
+            recent, self.heading_applied, self.stated_gnss_var))
 
     def scatter_yaw(self, yaw_rad: float | None = None) -> float:
         """The heading correction (rad) the trees' scatter is read at

@@ -101,22 +101,24 @@ class ReportBuilder:
     ) -> dict[str, Any]:
         """The report as a dict. ``truth_dbh_cm`` maps tree_id -> true DBH (e.g. from an
         evaluation's matches) for the filter comparison; ``extra`` is merged in at the top."""
-        trees = treemap.trees()
+        # the map's view and its reported trees once (TreeMap.trees, with its parts kept here)
+        config, reported = treemap.config, treemap.reported()
+        view = treemap.view(reported)
+        trees = [t.estimate(config, view) for t in reported]
         tentative = sum(1 for t in treemap.tracks() if t.status is TrackStatus.TENTATIVE)
         series = []  # each reported tree's DBH sequence with the fusion's estimate
-        for t, tree in zip(treemap.reported(), trees, strict=True):
+        for t, tree in zip(reported, trees, strict=True):
             h = t.history
             series.append(DbhSeries(t.track_id, h.values_cm, h.sigmas_cm, tree.dbh_cm,
                                     (truth_dbh_cm or {}).get(t.track_id)))
         tree_dbh = np.array([t.sigma_dbh_cm for t in trees])
-        view = treemap.view(treemap.reported())
-        unscattered = replace(treemap.config, position_scatter_floor=False)
+        unscattered = replace(config, position_scatter_floor=False)
         from_scatter = pos_from_scatter = 0
-        for t in treemap.reported():
-            floor, reported = t.floor(view.gnss_tau_s), t.reported_floor(treemap.config, view)
-            from_scatter += t.dbh_floor_var(treemap.config, floor[2, 2]) > floor[2, 2]
+        for t in reported:
+            floor, floored = t.floor(view.gnss_tau_s), t.reported_floor(config, view)
+            from_scatter += t.dbh_floor_var(config, floor[2, 2]) > floor[2, 2]
             booked = t.reported_floor(unscattered, view)
-            pos_from_scatter += np.trace(reported[:2, :2]) > np.trace(booked[:2, :2])
+            pos_from_scatter += np.trace(floored[:2, :2]) > np.trace(booked[:2, :2])
         tree_pos = np.array([math.sqrt(np.trace(t.cov_en) / 2.0) for t in trees])
         ovality = view.ovality
         report: dict[str, Any] = {
