@@ -9,6 +9,8 @@ Modules, one concern each:
 - :mod:`edge.mesh.keys`      the key space ``forest/<site>/<unit>/{summary,status,state,alive}``.
 - :mod:`edge.mesh.state`     the latest record per (unit, tree): versions, epochs, tombstones,
                              flood limits; idempotent and order independent.
+- :mod:`edge.mesh.resync`    when a unit that lost some of a peer's messages asks for its state
+                             again (the digest its status announces).
 - :mod:`edge.mesh.offsets`   the per-unit GNSS offsets and the joint position solution.
 - :mod:`edge.mesh.consensus` gated association across units and the deterministic fusion.
 - :mod:`edge.mesh.evidence`  own trees and their systematic shares from a tree map.

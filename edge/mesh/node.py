@@ -3,7 +3,8 @@ state queries and keeps the consensus (see edge.mesh.keys for the key space).
 
 Threads: Zenoh's callback threads only decode and store (under one lock); one worker thread
 flushes the rate-limited deltas and the periodic full refreshes, publishes the status, answers
-join events with a state query and recomputes the consensus when the state changed. Wall-clock
+join events (and peers whose status says they sent more than arrived, edge.mesh.resync)
+with a state query and recomputes the consensus when the state changed. Wall-clock
 times in the stats are UTC ns (``time.time_ns``); rate limits use the monotonic clock.
 """
 
@@ -26,6 +27,7 @@ from edge.fusion.estimate import TreeEstimate
 from edge.mesh import keys
 from edge.mesh.config import MeshConfig
 from edge.mesh.consensus import Consensus, reconcile
+from edge.mesh.resync import Resync, announced_digest
 from edge.mesh.state import MeshState
 from edge.mesh.wire import (
     KIND_DELTA,
@@ -94,8 +96,9 @@ class MeshNode:
             "messages_sent": 0, "bytes_sent": 0, "records_sent": 0, "delta_messages": 0,
             "full_messages": 0, "messages_received": 0, "bytes_received": 0,
             "state_replies_sent": 0, "state_replies_received": 0, "queries_sent": 0,
-            "skipped_own_trees": 0,
+            "skipped_own_trees": 0, "resync_queries": 0,
         }
+        self._resync = Resync(2 * self.config.status_interval_s)
         self._times: dict[str, int] = {}
         # never yet (monotonic s): a box booted seconds ago publishes at once too
         self._last_full = self._last_flush = self._last_status = -math.inf
@@ -208,6 +211,7 @@ class MeshNode:
         peers alive, per-unit offsets and tree counts."""
         with self._lock:
             cons = self._consensus
+            own = self.state.digest(self.unit)
             return {
                 "unit": self.unit,
                 "site": self.site,
@@ -220,6 +224,9 @@ class MeshNode:
                 "consensus_trees": len(cons.trees),
                 "offsets": [o.__dict__ for o in cons.offsets],
                 "own_trees": sum(1 for r in self._own.values() if not int(r["flags"]) & 0x80),
+                # what of its own trees this unit has sent (edge.mesh.resync)
+                "digest": [self.epoch_ns, 0, 0] if own is None else [
+                    own.epoch_ns, own.records, own.version_sum],
             }
 
     def close(self) -> None:
@@ -276,6 +283,11 @@ class MeshNode:
             return
         with self._lock:
             self._peer_status[unit] = status
+            announced = announced_digest(status)
+            if announced is not None and self._resync.wants_query(
+                    unit, announced, self.state.digest(unit), time.monotonic()):
+                self._want_query = True  # it holds more than arrived here (edge.mesh.resync)
+                self._stats["resync_queries"] += 1
 
     def _on_query(self, query: zenoh.Query) -> None:
         try:

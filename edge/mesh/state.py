@@ -56,10 +56,30 @@ class _Bucket:
 
 @dataclass
 class UnitState:
-    """What one unit said: its epoch and the latest record (and its base_ns) per tree id."""
+    """What one unit said: its epoch and the latest record (and its base_ns) per tree id;
+    ``version_sum``: the sum of those records' versions (see ``MeshState.digest``)."""
 
     epoch_ns: int
     records: dict[int, tuple[np.void, int]] = field(default_factory=dict)
+    version_sum: int = 0
+
+
+@dataclass(frozen=True)
+class Digest:
+    """A unit's records in three numbers (``MeshState.digest``), sent in its status."""
+
+    epoch_ns: int
+    records: int
+    version_sum: int
+
+    def behind(self, held: Digest | None) -> bool:
+        """Whether ``held`` (what another unit holds of this one) lacks part of it: an older
+        epoch, fewer records or older versions. A holder ahead of this digest (a status older
+        than the records it got since) is not behind."""
+        if held is None or held.epoch_ns < self.epoch_ns:
+            return self.records > 0
+        return held.epoch_ns == self.epoch_ns and (held.records < self.records
+                                                    or held.version_sum < self.version_sum)
 
 
 @dataclass(frozen=True)
@@ -140,17 +160,29 @@ class MeshState:
         for rec in batch.records:
             tree_id = int(rec["tree_id"])
             old = state.records.get(tree_id)
-            if old is not None and int(old[0]["version"]) >= int(rec["version"]):
+            had = 0 if old is None else int(old[0]["version"])
+            if old is not None and had >= int(rec["version"]):
                 continue
             if old is None and len(state.records) >= cap:
                 self._reject("too_many_trees", unit)
                 continue
             state.records[tree_id] = (rec.copy(), batch.base_ns)
+            state.version_sum += int(rec["version"]) - had
             self.accepted_records += 1
             changed = True
         if changed:
             self.generation += 1
         return changed
+
+    def digest(self, unit: str) -> Digest | None:
+        """What is held of ``unit``: (epoch ns, records, sum of their versions), tombstones
+        included; None when nothing is. A unit's versions only grow, so a holder that lacks a
+        record or an update of that epoch has fewer records or a smaller sum than the unit's own
+        digest (``behind``)."""
+        state = self.units.get(unit)
+        if state is None:
+            return None
+        return Digest(state.epoch_ns, len(state.records), state.version_sum)
 
     def unit_records(self, unit: str) -> tuple[int, list[tuple[np.void, int]]]:
         """(epoch, records sorted by tree id, tombstones included) of one unit."""
