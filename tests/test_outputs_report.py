@@ -65,33 +65,6 @@ def test_report_counts_budget_and_filters(tmp_path):
     assert json.loads(path.read_text()) == json.loads(json.dumps(report))
 
 
-def test_a_lidar_quieter_than_stated_is_reported_from_the_fits_residuals(caplog):
-    """report.json's lidar_noise_check: the median of the fits' residual over the one the
-    rig's sigmas expect (edge.measure.noise_check); under 0.75 the LiDAR is quieter than
-    stated, logged once with what to do. Readings without a fit (camera boxes with no LiDAR
-    circle) are not counted."""
-    def readings(ratios):
-        return [dataclasses.replace(observation(T0_NS + k * 10**8, 1.0, 2.0, 30.0), features={
-            "residual_rms_m": 0.027 * q, "nominal_rms_m": 0.027}) for k, q in enumerate(ratios)]
-
-    as_stated, quieter = ReportBuilder(), ReportBuilder()
-    as_stated.add_observations(readings([0.803, 0.862, 0.905, 1.403, 0.843]))
-    quieter.add_observations(readings([0.403, 0.447, 0.452, 0.905, 0.433]))
-    quieter.add_observations([observation(T0_NS, 1.0, 2.0, 30.0)])  # no fit figures
-    check = as_stated.build(TreeMap())["lidar_noise_check"]
-    assert check["fit_residual_over_expected"] == pytest.approx(0.862, abs=0.01)  # to a bin
-    assert check["readings"] == 5 and not check["quieter_than_stated"]
-    assert not caplog.records
-    for _ in range(2):
-        check = quieter.build(TreeMap())["lidar_noise_check"]
-    assert check["fit_residual_over_expected"] == pytest.approx(0.447, abs=0.01)
-    assert check["readings"] == 5 and check["quieter_than_stated"]
-    assert [r.getMessage() for r in caplog.records].count(caplog.records[0].getMessage()) == 1
-    assert "range_sigma_m" in caplog.records[0].getMessage()
-    empty = ReportBuilder().build(TreeMap())["lidar_noise_check"]
-    assert empty["fit_residual_over_expected"] is None and not empty["quieter_than_stated"]
-
-
 def test_empty_report_is_strict_json(tmp_path):
     report = ReportBuilder().build(TreeMap())
     assert report["counts"]["trees_confirmed"] == 0

@@ -38,12 +38,16 @@ SECONDS = 20.0
 #: RTK float: every scan its own window, and the GNSS drift model in each tree (edge.fusion.drift)
 #: is state the checkpoint must carry too
 GNSS = "rtk-float"
+#: a LiDAR quieter than its rig.toml says: the run reads its noise and measures the later windows
+#: with it (edge.pipeline.lidar_noise), state the checkpoint must carry as well
+RANGE_SIGMA_M = 0.01
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim")
-    return simulate(out, SimConfig(seed=3, seconds=SECONDS, camera=False, gnss_mode=GNSS)).recording
+    return simulate(out, SimConfig(seed=3, seconds=SECONDS, camera=False, gnss_mode=GNSS,
+                                   range_sigma_m=RANGE_SIGMA_M)).recording
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +83,9 @@ def _cursor(db: Path) -> Cursor | None:
 def test_kill9_and_restart_give_the_same_map_without_duplicates(recording, reference, tmp_path):
     ref_report = json.loads((reference / "report.json").read_text())
     assert ref_report["checkpoint"]["checkpoints"] > 12
+    # killed after the noise was read: the restarted run measures with what was read
+    noise_from = ref_report["lidar_noise_check"]["applied_from_window"]
+    assert noise_from is not None and ref_report["lidar_noise_check"]["range_sigma_scale"] < 1
     out = tmp_path / "run"
     proc = _replay(recording, out)
     db = out / CHECKPOINT_FILE
@@ -86,7 +93,7 @@ def test_kill9_and_restart_give_the_same_map_without_duplicates(recording, refer
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         cursor = _cursor(db)
-        if cursor is not None and cursor.windows >= 10:
+        if cursor is not None and cursor.windows >= max(10, noise_from - 5):
             os.kill(proc.pid, signal.SIGKILL)
             killed_at = cursor
             break
@@ -105,7 +112,8 @@ def test_kill9_and_restart_give_the_same_map_without_duplicates(recording, refer
     assert report["checkpoint"]["resumed"] is True
     assert report["checkpoint"]["windows_restored"] == left.windows
     # the report is whole: what the windows before the restart counted came back with the map
-    for section in ("counts", "rejections", "uncertainty_budget", "temporal_filters"):
+    for section in ("counts", "rejections", "uncertainty_budget", "temporal_filters",
+                    "lidar_noise_check"):
         assert report[section] == ref_report[section], section
     assert report["pipeline"]["counters"] == ref_report["pipeline"]["counters"]
 

@@ -343,6 +343,7 @@ class PipelineWorker:
             extra: dict[str, Any] = {
                 "edge": __version__,
                 "pipeline": p.counter_report(),
+                "lidar_noise_check": p.lidar_noise.report(),
                 # where the windows ran: split in two, and their frames detected ahead
                 "window_queue": {"windows_split": p.window_queue.windows_split,
                                  "early_detections": p.window_queue.early_detections,

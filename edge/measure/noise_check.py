@@ -9,21 +9,34 @@ DBH high (+0.4 cm at 2 cm of noise and +0.7 to +1.1 cm at 1 cm against the state
 those forests; README, "quieter than its rig.toml"), so a median under QUIETER_RATIO is
 reported and logged with what to do. A noisier LiDAR is not told apart this way (the inlier
 cut takes the tails off: 0.90 at 1.5 times the stated noise).
+
+``range_sigma_scale`` reads the noise from the median. On those drives the median falls on a
+straight line in the range noise: 0.85 at the stated noise, 0.65 at two thirds and 0.45 at a third
+of it (seed 307), which meets zero noise at ZERO_RATIO. The reading takes the line from ZERO_RATIO
+to QUIETER_RATIO at the stated noise instead, so it is 1 wherever the check does not say quieter
+and reads up to a fifth noisier than the drives' line: residuals also hold what no range noise
+makes (bark, an outline that is not a circle, the pose's jitter between merged sweeps: 0.63 on the
+RTK-float drive at a third), and a sigma read too small would make the DBH's sigma too small. It
+never says noisier than stated.
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterable
 
 import numpy as np
 
 from edge.measure.types import StemObservation
 
-log = logging.getLogger(__name__)
-
 #: a median ratio under this says the LiDAR is quieter than stated (see the module doc)
 QUIETER_RATIO = 0.75
+#: where the median's straight line in the range noise meets zero noise (see the module doc)
+ZERO_RATIO = 0.25
+#: the range sigma is never read below this share of the stated one
+MIN_SCALE = 1 / 3
+#: readings the median needs before ``range_sigma_scale`` reads it (its standard error is then
+#: under 0.02: the ratios' interquartile range is about 0.15 to 0.2)
+MIN_READINGS = 150
 #: ratios are counted in bins this wide (the median is read from them: no readings are kept)
 _BIN = 0.01
 _N_BINS = 400  # ratios over 4 land in the last bin
@@ -34,7 +47,6 @@ class NoiseCheck:
 
     def __init__(self) -> None:
         self.counts = np.zeros(_N_BINS, dtype=np.int64)
-        self._warned = False
 
     def add(self, observations: Iterable[StemObservation]) -> None:
         """Count the readings that have both figures (a camera reading without a fit has none)."""
@@ -52,16 +64,37 @@ class NoiseCheck:
             return None
         return (int(np.searchsorted(np.cumsum(self.counts), (n + 1) / 2)) + 0.5) * _BIN
 
+    @property
+    def readings(self) -> int:
+        return int(self.counts.sum())
+
+    def quieter(self) -> bool:
+        """Whether the median says the LiDAR is quieter than stated."""
+        median = self.median()
+        return median is not None and median < QUIETER_RATIO
+
+    def range_sigma_scale(self) -> float | None:
+        """The LiDAR's range sigma as a share of the stated one that the median reads (see the
+        module doc), in [MIN_SCALE, 1]: 1 from QUIETER_RATIO up; None under MIN_READINGS."""
+        median = self.median()
+        if median is None or self.readings < MIN_READINGS:
+            return None
+        return float(min(1.0, max(MIN_SCALE, (median - ZERO_RATIO) / (QUIETER_RATIO - ZERO_RATIO))))
+
     def report(self) -> dict[str, object]:
-        """report.json's ``lidar_noise_check``; a quieter LiDAR is logged once as a warning."""
-        median, n = self.median(), int(self.counts.sum())
-        quieter = median is not None and median < QUIETER_RATIO
-        if quieter and not self._warned:
-            self._warned = True
-            log.warning("the stem fits' residuals are %.2f of what rig.toml's LiDAR sigmas "
-                        "expect (about 0.85 where it is as noisy as stated; under %.2f: "
-                        "quieter): a LiDAR quieter than stated biases the DBH high; set "
-                        "[lidar] range_sigma_m to the sensor's noise", median, QUIETER_RATIO)
+        """report.json's ``lidar_noise_check`` figures."""
+        median = self.median()
         return {"fit_residual_over_expected": None if median is None else round(median, 3),
-                "readings": n, "quieter_than_stated": quieter,
+                "readings": self.readings, "quieter_than_stated": self.quieter(),
                 "quieter_below": QUIETER_RATIO}
+
+    def state(self) -> dict[str, int]:
+        """The counts as JSON-able {bin: count} of the bins that have any (a checkpoint's)."""
+        return {str(k): int(self.counts[k]) for k in np.flatnonzero(self.counts)}
+
+    @classmethod
+    def from_state(cls, state: dict[str, int]) -> NoiseCheck:
+        check = cls()
+        for k, n in state.items():
+            check.counts[int(k)] = int(n)
+        return check

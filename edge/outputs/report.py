@@ -22,8 +22,6 @@ and :meth:`ReportBuilder.build` turns it, with the tree map, into one JSON-ready
   edge.fusion.ovality.map_prior), in units of the outline model's harmonic-2 sigma: the view
   bias ``along_view`` with its ``along_view_sigma``, and the ovality's spread ``scale`` (1: as
   modelled, more: more oval than modelled, or something that trends with the view direction);
-- ``lidar_noise_check``: the stem fits' residual over the one the rig's LiDAR sigmas expect
-  (edge.measure.noise_check: a median under 0.75 says the LiDAR is quieter than stated);
 - ``timings_s``: total seconds per named stage and calls;
 - ``temporal_filters``: :func:`edge.fusion.temporal.compare_filters` over the confirmed trees
   (with truth where a truth DBH per tree id is given).
@@ -44,7 +42,6 @@ import numpy as np
 from edge.fusion.estimate import TrackStatus
 from edge.fusion.temporal import DbhSeries, compare_filters
 from edge.fusion.treemap import TreeMap
-from edge.measure.noise_check import NoiseCheck
 from edge.measure.types import Rejection, StemObservation
 from edge.outputs.inventory import write_text_atomic
 
@@ -54,7 +51,6 @@ class ReportBuilder:
 
     def __init__(self) -> None:
         self.observations = 0
-        self.noise = NoiseCheck()
         self.by_source: Counter[str] = Counter()
         self.rejections: Counter[str] = Counter()
         self._dbh_sq: dict[str, float] = {}
@@ -68,7 +64,6 @@ class ReportBuilder:
 
     def add_observations(self, observations: Iterable[StemObservation]) -> None:
         observations = list(observations)
-        self.noise.add(observations)
         for obs in observations:
             self.observations += 1
             self.by_source[obs.source] += 1
@@ -153,7 +148,6 @@ class ReportBuilder:
                                   "along_view_sigma": math.sqrt(ovality.along_view_var),
                                   "scale": ovality.scale},
             },
-            "lidar_noise_check": self.noise.report(),
             "timings_s": {
                 k: {"total": self._seconds[k], "calls": self._calls[k]}
                 for k in sorted(self._seconds)

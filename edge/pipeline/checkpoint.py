@@ -180,7 +180,9 @@ class Checkpoint:
         """Put the stored map into ``pipeline``; returns the windows it will pass over."""
         if self.resumed is None:
             return 0
-        pipeline.resume(self.store.load(pipeline.config.fusion), self.resumed.windows)
+        noise = self.store.state().get("lidar_noise")
+        pipeline.resume(self.store.load(pipeline.config.fusion), self.resumed.windows,
+                        None if noise is None else json.loads(noise))
         return self.resumed.windows
 
     def log(self, observations: list[StemObservation]) -> None:
@@ -188,15 +190,16 @@ class Checkpoint:
         self._unlogged += observations
 
     def save(self, pipeline: Pipeline, *, complete: bool = False) -> Cursor:
-        """Commit the map with its cursor, the pipeline's counters and rejections and the
-        observations logged since the last save, as one transaction (call at a window boundary,
-        right after a ``push``)."""
+        """Commit the map with its cursor, the pipeline's counters, rejections and LiDAR noise
+        reading (edge.pipeline.lidar_noise) and the observations logged since the last save, as
+        one transaction (call at a window boundary, right after a ``push``)."""
         if not self._merged:
             raise RuntimeError("a resumed pipeline is saved only after it passed the restore point")
         cursor = Cursor(self.key, pipeline.windows, pipeline.window_t_ns, complete)
         state = {
             "counters": json.dumps(dict(sorted(pipeline.counters.items()))),
             "rejections": json.dumps(dict(sorted(pipeline.rejections.items()))),
+            "lidar_noise": json.dumps(pipeline.lidar_noise.state()),
         }
         self.store.save(
             pipeline.tree_map,

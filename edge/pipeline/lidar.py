@@ -45,7 +45,11 @@ class LidarConfig:
     (edge.pose.local_fit) instead of the raw fixes, where that fit places them relative to each
     other to within ``merge_max_relative_sigma_m`` (its own 1-sigma under the fixes' scatter
     about it); where it does not (a single fix's decimetre jitter, a track too short), they are
-    measured one by one. ``track_fit_span_s`` 0 turns the fit off."""
+    measured one by one. ``track_fit_span_s`` 0 turns the fit off.
+
+    ``range_sigma_from_fits``: where the stem fits read the LiDAR quieter than the rig's range
+    sigma, measure the rest of the run with the sigma they read (edge.pipeline.lidar_noise;
+    report.json ``lidar_noise_check``). False: the rig's sigma throughout."""
 
     cut_angle_deg: float = 0.0
     min_range_m: float = 0.8
@@ -55,6 +59,7 @@ class LidarConfig:
     track_fit_span_s: float = 2.0
     merge_max_relative_sigma_m: float = 0.01
     pose_wait_s: float = 2.0
+    range_sigma_from_fits: bool = True
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import logging
 import time
 from collections import Counter
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +46,7 @@ from edge.pipeline.camera import CameraIntake, FrameDetector
 from edge.pipeline.config import EdgeConfig
 from edge.pipeline.gnss import GnssIntake, ImuIntake
 from edge.pipeline.lidar import LidarIntake, Window
+from edge.pipeline.lidar_noise import LidarNoise
 from edge.pipeline.window_queue import PendingWindow, WindowQueue
 from edge.pipeline.window_stage import WindowJob, WindowSettings
 from edge.pose import PoseTrack, SiteFrame
@@ -112,6 +114,8 @@ class Pipeline:
         self.resume_windows = 0
         self._assembled = 0  # windows the LiDAR intake completed (fused or not)
         lidar = rig.lidar
+        #: the range sigma each window is measured with (the rig's, or the one the fits read)
+        self.lidar_noise = LidarNoise(lidar.effective_range_sigma_m, c.lidar.range_sigma_from_fits)
         self.camera: CameraIntake | None = None
         frame_detector = None
         if c.camera.enabled:
@@ -218,13 +222,17 @@ class Pipeline:
                               0.0 if gnss is None else gnss.heading_offset_deg,
                               self.tree_map.heading_correction(reported) is not None)
 
-    def resume(self, tree_map: TreeMap, windows: int) -> None:
+    def resume(self, tree_map: TreeMap, windows: int,
+               lidar_noise: dict[str, Any] | None = None) -> None:
         """Continue from a checkpoint: ``tree_map`` holds the first ``windows`` windows, which a
         replay from the start passes over (neither measured nor fused again); the live
-        daemon's restored map passes over none. The map takes the rig's heading sigma."""
+        daemon's restored map passes over none. The map takes the rig's heading sigma;
+        ``lidar_noise``: the checkpoint's LidarNoise.state (None: none was kept)."""
         tree_map.heading_sigma_deg = self.tree_map.heading_sigma_deg
         self.tree_map = tree_map
         self.resume_windows = windows
+        if lidar_noise is not None:
+            self.lidar_noise.restore(lidar_noise)
 
     def poll(self) -> int:
         """Fold the measurement results that are ready into the map, in window order (with a
@@ -246,6 +254,8 @@ class Pipeline:
             self.windows += 1
             self.window_t_ns = window.t_last_ns
             return
+        if self.lidar_noise.reading:  # the windows before the reading could change are fused
+            self.window_queue.settle(LidarNoise.LAG_WINDOWS)
         self.window_queue.add(self._prepare(window))
 
     def _prepare(self, window: Window) -> PendingWindow:
@@ -265,7 +275,8 @@ class Pipeline:
         pose = self.track.at(np.array([window.t_mid_ns]))
         job = WindowJob(window.t_mid_ns, window.xyz[keep], window.sensor_xyz[keep],
                         window.sweep[keep], gz, pose.cov_en[0], float(pose.heading_sigma_rad[0]),
-                        pose_jitter_m=window.pose_jitter_m)
+                        pose_jitter_m=window.pose_jitter_m,
+                        range_sigma_m=self.lidar_noise.sigma_for(self._assembled))
         frame = self.camera.frame_for(window.t_mid_ns) if self.camera is not None else None
         if frame is not None:
             view = self._camera_view(frame.sensor_ns, frame.calibration)
@@ -322,6 +333,7 @@ class Pipeline:
                 self.rejections[result.reason] += 1
             else:
                 found.append(result)
+        self.lidar_noise.add(found, self.windows)
         start = time.perf_counter()
         self.observations += found
         self.counters["observations"] += len(found)

@@ -136,6 +136,10 @@ class WindowQueue:
         self._send()
         return self._collect(block_above=None)
 
+    def settle(self, windows: int) -> None:
+        """Wait until at most ``windows`` windows are left unfused (the older ones fused)."""
+        self._collect(block_above=windows)
+
     def drain(self) -> None:
         """Wait for every window and fuse it."""
         self._collect(block_above=0)

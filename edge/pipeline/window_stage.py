@@ -73,7 +73,9 @@ class WindowJob:
     detections (boxes in original pixels, masks at 1/``mask_scale``). ``part`` (k, n): measure
     only the k-th of n consecutive parts of the window's candidates (every part finds them all;
     ``merge_parts`` joins the parts' results). ``pose_jitter_m``: the window's GNSS jitter
-    (edge.pipeline.lidar.Window), booked as random instead of as part of the common bias."""
+    (edge.pipeline.lidar.Window), booked as random instead of as part of the common bias.
+    ``range_sigma_m``: the LiDAR range sigma (m) the window is measured with
+    (edge.pipeline.lidar_noise; None: the settings', the rig's)."""
 
     t_mid_ns: int
     xyz: np.ndarray
@@ -88,6 +90,7 @@ class WindowJob:
     mask_scale: int = 1
     part: tuple[int, int] = (0, 1)
     pose_jitter_m: float = 0.0
+    range_sigma_m: float | None = None
 
 
 @dataclass
@@ -218,6 +221,7 @@ def stem_points(
     # the jitter varies from one window to the next: the random part, not the common bias
     bias_cov = psd(job.pose_cov_en * settings.gnss_bias_fraction
                    - job.pose_jitter_m**2 * np.eye(2))
+    range_sigma_m = settings.range_sigma_m if job.range_sigma_m is None else job.range_sigma_m
     points = []
     for cand in [*candidates, *image]:
         from_camera = isinstance(cand, CameraCandidate)
@@ -229,7 +233,7 @@ def stem_points(
             pose_cov_en=job.pose_cov_en,
             pose_bias_cov_en=bias_cov,
             heading_sigma_rad=job.heading_sigma_rad,
-            range_sigma_m=settings.range_sigma_m,
+            range_sigma_m=range_sigma_m,
             angle_sigma_rad=settings.angle_sigma_rad,
             extrinsic_sigma_xyz_m=settings.extrinsic_sigma_xyz_m,
             extrinsic_sigma_rpy_rad=settings.extrinsic_sigma_rpy_rad,
