@@ -199,14 +199,35 @@ def test_a_receiver_that_says_rtk_fixed_while_it_drifts_is_overruled_by_the_tree
     assert trusted.drift_checked == 0
 
 
+def test_trees_seen_a_few_times_each_tell_the_drift_check_too():
+    """As above, at 0.7 readings a second: a tree is seen at most 12 times (a receiver that says
+    RTK fixed, its windows measured a sweep at a time, gave about a reading a second on the
+    simulator's drives). With ten readings needed no tree told the map the bias over seeds
+    1-6: 9-18 of 60 stems twice, 1-5 % of the ellipses held their stem. With MIN_OBS_FOR_DRIFT
+    (6) the check fused 105-149 of about 177 batches with the bias the trees show: 0-3 stems
+    twice, ellipses 0.75-0.95 (seed 2 here: 0 and 0.95)."""
+    rng = np.random.default_rng(2)
+    trees = _strip_road(rng, 60)
+    drive = drive_by(trees, rng, scan_hz=0.7, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
+                     reported_gnss_sigma_m=0.011)
+    checked = _fused(drive, {0: FusionConfig()})[0]
+    assert max(t.n_obs for t in checked.reported()) <= 12
+    coverage, matched = _position_coverage(checked, trees)
+    assert matched >= len(trees) - 1
+    assert len(checked.trees()) - matched <= 3
+    assert checked.drift_checked > 0.5 * len(drive.batches)
+    assert coverage >= 0.8, coverage
+
+
 def test_trees_fused_before_the_drift_check_took_over_report_the_bias_they_lack():
     """The receiver says RTK fixed while it drifts (as above): the trees seen before the map
-    could tell were fused with its 1.1 cm and, left as they are, 2 of their 17 ellipses (seeds
-    1-4) hold their stem. The map's view books them the share of the bias the trees show that
-    their readings lack (edge.fusion.drift.unbooked_bias_var): 14 of 17. The trees fused with
-    the shown bias already get nothing more."""
+    could tell were fused with its 1.1 cm and, left as they are, 6 of their 13 ellipses (seeds
+    1-8) hold their stem. The map's view books them the share of the bias the trees show that
+    their readings lack (edge.fusion.drift.unbooked_bias_var): 10 of 13. The trees fused with
+    the shown bias already get nothing more. (With ten readings a tree before it told the
+    drift check, seeds 1-4 alone had 17 such trees: 2 and 14 held their stem.)"""
     early = {True: [], False: []}
-    for seed in (1, 2, 3, 4):
+    for seed in range(1, 9):
         rng = np.random.default_rng(seed)
         trees = _strip_road(rng, 60)
         drive = drive_by(trees, rng, scan_hz=2.0, gnss_sigma_m=0.15, gnss_tau_s=GNSS_TAU_S,
@@ -228,7 +249,7 @@ def test_trees_fused_before_the_drift_check_took_over_report_the_bias_they_lack(
                     np.hypot(xy[:, 0] - est.east_m, xy[:, 1] - est.north_m))]
                 early[booked].append(float(d @ np.linalg.solve(est.cov_en, d)) <= CHI2_95_2DOF)
     assert len(early[True]) >= 10
-    assert np.mean(early[False]) < 0.3 and np.mean(early[True]) > 0.7, early
+    assert np.mean(early[True]) > 0.7 and sum(early[True]) >= sum(early[False]) + 3, early
 
 
 def test_drift_model_gives_honest_position_coverage_where_the_full_floor_is_too_wide(float_drive):

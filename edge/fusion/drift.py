@@ -39,6 +39,13 @@ TAU_GRID_S = np.geomspace(0.25, 1.0e5, 160)
 _COARSE = np.unique(np.append(np.arange(0, TAU_GRID_S.size, 13), TAU_GRID_S.size - 1))
 #: a tree informs tau only with at least this many observations
 MIN_OBS_FOR_TAU = 10
+#: ... and the drift check's bias size (DriftMoments.drift_variance) with this many: the check
+#: takes the median over at least MIN_TREES_FOR_DRIFT trees, which averages their few readings'
+#: noise. Where a receiver says RTK fixed while it drifts as float and the windows are measured
+#: a sweep at a time, a tree gets about a reading a second: at ten, five trees told only after
+#: 30 s, and the drift had split stems into second copies by then (README, "the drift check's
+#: trees")
+MIN_OBS_FOR_DRIFT = 6
 #: the drift check (:func:`shown_bias_var`): the GNSS-bias sigma the trees must show, in
 #: multiples of the receiver's, before the map takes their word over the receiver's (on our
 #: drives, whose receiver tells the truth, they showed at most 2.0x)
@@ -240,9 +247,9 @@ class DriftMoments:
         that makes these observations scatter as they do beyond their random noise and all
         their other systematic parts (those taken as varying from reading to reading: the low
         side): (excess - other) / (1 - K(tau)), whatever the receiver's sigma says. None below
-        MIN_OBS_FOR_TAU observations, or where 1 - K < MIN_DRIFT_SHARE (times too close
+        MIN_OBS_FOR_DRIFT observations, or where 1 - K < MIN_DRIFT_SHARE (times too close
         together to show the drift). ``t_ns``, ``counts``, ``yaw_rad``: as for :meth:`tau_s`."""
-        if self.n < MIN_OBS_FOR_TAU:
+        if self.n < MIN_OBS_FOR_DRIFT:
             return None
         share = 1.0 - float(gm_average_factor(t_ns, tau_s, counts))
         if share < MIN_DRIFT_SHARE:
