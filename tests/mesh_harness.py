@@ -155,6 +155,16 @@ class Unit:
         return json.loads((self.out / "mesh.json").read_text(encoding="utf-8"))
 
 
+def until(cond, timeout_s: float = 10.0) -> bool:
+    """Poll ``cond()`` every 50 ms until it is true (True) or ``timeout_s`` passed (False)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
 def units_column(text: str) -> set[str]:
     """Every unit id named in a consensus CSV text."""
     out: set[str] = set()

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import zenoh
-from mesh_harness import free_ports, peer_config
+from mesh_harness import free_ports, peer_config, until
 from mesh_synth import forest, unit_view
 
 from edge.errors import InputError
@@ -20,15 +20,6 @@ from edge.mesh.node import MeshNode
 from edge.outputs.inventory import format_inventory
 
 ORIGIN = (61.8474, 24.2948, 180.0)
-
-
-def _until(cond, timeout_s=10.0):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 @pytest.fixture(scope="module")
@@ -55,14 +46,14 @@ def test_only_changes_go_out_and_removals_are_tombstones(pair):
     truth = forest(rng, 20)
     trees, sp, sd, _ = unit_view(rng, truth, np.ones(20, bool), 0.03, 0.05, unit="a")
     assert a.publish(trees, sp, sd) == 20
-    assert _until(lambda: b.stats()["units_held"].get("a") == 20)
+    assert until(lambda: b.stats()["units_held"].get("a") == 20)
     sent = a.stats()["records_sent"]
     assert a.publish(trees, sp, sd) == 0  # nothing changed: nothing queued
     changed = [replace(t, n_obs=t.n_obs + 1) if t.tree_id <= 3 else t for t in trees]
     assert a.publish(changed, sp, sd) == 3
-    assert _until(lambda: a.stats()["records_sent"] == sent + 3)
+    assert until(lambda: a.stats()["records_sent"] == sent + 3)
     assert a.publish(changed[1:], sp[1:], sd[1:]) == 1  # tree 1 is gone: one tombstone
-    assert _until(lambda: b.stats()["consensus_trees"] == 19)
+    assert until(lambda: b.stats()["consensus_trees"] == 19)
     bad = replace(trees[0], tree_id=99, east_m=float("nan"))
     a.publish([*changed[1:], bad], [*sp[1:], 0.5], [*sd[1:], 0.5])
     assert a.stats()["skipped_own_trees"] == 1
@@ -75,11 +66,11 @@ def test_consensus_status_and_liveliness(pair):
     trees, sp, sd, _ = unit_view(rng, truth, truth[:, 1] > 0, 0.03, 0.05, unit="b")
     b.publish(trees, sp, sd)
     b.publish_status({"state": "testing"})
-    assert _until(lambda: format_inventory(a.consensus_rows())
+    assert until(lambda: format_inventory(a.consensus_rows())
                   == format_inventory(b.consensus_rows())
                   and a.stats()["units_held"].get("b") == len(trees))
     assert {"a", "b"} <= {u for r in a.consensus_rows() for u in r.units}
-    assert _until(lambda: any(s.get("state") == "testing" and s["unit"] == "b"
+    assert until(lambda: any(s.get("state") == "testing" and s["unit"] == "b"
                               for s in list(statuses)))
     assert a.stats()["peers_alive"] == ["b"]
 

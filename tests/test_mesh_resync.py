@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from mesh_harness import free_ports, peer_config
+from mesh_harness import free_ports, peer_config, until
 from mesh_synth import forest, unit_view
 
 from edge.mesh.config import MeshConfig
@@ -72,15 +72,6 @@ def test_announced_digest_takes_three_non_negative_integers_only():
         assert announced_digest(bad) is None
 
 
-def _until(cond, timeout_s):
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return False
-
-
 def test_a_unit_that_dropped_deltas_catches_up_from_the_status(tmp_path):
     rng = np.random.default_rng(5)
     trees, sp, sd, _ = unit_view(rng, forest(rng, 60), np.ones(60, bool), 0.03, 0.05, unit="a")
@@ -92,14 +83,14 @@ def test_a_unit_that_dropped_deltas_catches_up_from_the_status(tmp_path):
     b = MeshNode(peer_config(tmp_path / "b.json5", p[1], [p[0]]), "s3", "b", ORIGIN,
                  MeshConfig(**fast, max_messages_per_s=1.0, burst_messages=2))
     try:
-        assert _until(lambda: "a" in b.stats()["peers_alive"]
+        assert until(lambda: "a" in b.stats()["peers_alive"]
                       and "b" in a.stats()["peers_alive"], 10.0)
         time.sleep(2.5)  # b's flood bucket refills after its first query's replies
         for k in range(1, 21):  # 20 deltas of 3 new trees each, faster than b takes them
             a.publish(trees[:3 * k], sp[:3 * k], sd[:3 * k])
             time.sleep(0.07)
         assert b.stats()["rejected"].get("flood", 0) > 0, "b dropped nothing: no test"
-        assert _until(lambda: b.stats()["units_held"].get("a") == 60, 15.0), b.stats()
+        assert until(lambda: b.stats()["units_held"].get("a") == 60, 15.0), b.stats()
         assert b.stats()["resync_queries"] >= 1
         assert b.stats()["digest"] == [b.epoch_ns, 0, 0]
         assert a.stats()["digest"] == [a.epoch_ns, 60, 60]
