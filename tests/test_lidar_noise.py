@@ -12,6 +12,7 @@ import logging
 
 import pytest
 
+from edge.daemon.worker import PipelineWorker
 from edge.fusion.synthetic import T0_NS, observation
 from edge.measure.noise_check import MIN_READINGS, MIN_SCALE, NoiseCheck
 from edge.pipeline.config import EdgeConfig, LidarConfig
@@ -132,3 +133,36 @@ def test_a_deep_measurement_queue_reads_it_at_the_same_window(quiet_recording):
     assert here[0]["applied_from_window"] is not None
     deep = trees(measure_workers=1, max_pending=3 * LidarNoise.LAG_WINDOWS, split_windows=True)
     assert deep == here
+
+
+def test_a_daemon_restarted_after_the_reading_measures_with_it_from_its_first_window():
+    noise = LidarNoise(0.03, from_fits=True)
+    noise.add(readings([0.45] * MIN_READINGS), window=20)
+    state = json.loads(json.dumps(noise.state()))
+    replayed, restarted = LidarNoise(0.03, True), LidarNoise(0.03, True)
+    replayed.restore(state)  # a replay feeds the old windows again: the same numbering
+    restarted.restore(state, renumbered=True)
+    assert replayed.sigma_for(1) == 0.03 and replayed.sigma_for(noise.from_window) < 0.03
+    assert restarted.sigma_for(1) == replayed.sigma_for(noise.from_window)
+    assert not restarted.reading
+
+
+def test_the_daemon_keeps_the_reading_in_its_tree_store(quiet_recording, tmp_path):
+    """edge run's pipeline thread saves the reading with the map (the store's cursor) and a
+    restart with ``resume`` measures with it from its first window."""
+    store = tmp_path / "trees.sqlite"
+    before = Pipeline(rig_of(quiet_recording))
+    before.lidar_noise.add(readings([0.45] * MIN_READINGS), window=20)
+    saver = PipelineWorker(before, None, tmp_path, store_path=store, resume=True,
+                           outputs_period_s=30.0)
+    saver._open_store()
+    saver._store.save(before.tree_map, cursor=saver._cursor())
+    saver._store.close()
+    after = Pipeline(rig_of(quiet_recording))
+    loader = PipelineWorker(after, None, tmp_path, store_path=store, resume=True,
+                            outputs_period_s=30.0)
+    loader._open_store()
+    loader._store.close()
+    read = before.lidar_noise.sigma_for(21 + LidarNoise.LAG_WINDOWS)
+    assert after.lidar_noise.sigma_for(1) == read
+    assert after.lidar_noise.sigma_for(1) < 0.02

@@ -137,7 +137,7 @@ class PipelineWorker:
         cursor = self._store.cursor
         if self.resume and cursor:
             state = json.loads(cursor)
-            p.resume(self._store.load(p.config.fusion), 0)
+            p.resume(self._store.load(p.config.fusion), 0, state.get("lidar_noise"))
             origin = state.get("site_origin")
             if origin is not None and p.gnss.site is None:
                 from edge.pose import SiteFrame
@@ -152,6 +152,7 @@ class PipelineWorker:
     def _cursor(self) -> str:
         site = self.pipeline.site
         return json.dumps({"site_origin": list(site.origin) if site else None,
+                           "lidar_noise": self.pipeline.lidar_noise.state(),
                            "saved_ns": time.time_ns()})
 
     def _run(self) -> None:

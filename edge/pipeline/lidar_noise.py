@@ -9,7 +9,8 @@ windows from ``LAG_WINDOWS`` windows after the one that completed the reading wi
 (1: as stated, nothing changes). The change takes effect at a window fixed by the fusion order, not
 by how far the measurement workers have run ahead (the pipeline waits for them before a window
 that could be affected, ``settle``), so a replay gives the same inventory with or without
-workers, and a checkpoint carries the reading (``state``) so a resumed run goes on with it.
+workers. A checkpoint carries the reading (``state``), so a resumed replay goes on with it, and
+so does ``edge run``'s tree store: a restarted daemon measures with it from its first window.
 """
 
 from __future__ import annotations
@@ -98,9 +99,13 @@ class LidarNoise:
         """What a checkpoint keeps (JSON-able)."""
         return {"counts": self.check.state(), "scale": self.scale, "from_window": self.from_window}
 
-    def restore(self, state: dict[str, Any]) -> None:
-        """Go on from a checkpoint's ``state``."""
+    def restore(self, state: dict[str, Any], renumbered: bool = False) -> None:
+        """Go on from a checkpoint's ``state``. ``renumbered``: the windows are counted anew
+        from 1 (a live daemon after a restart, whose old windows are not fed again), so a
+        sigma read before applies from the first."""
         self.check = NoiseCheck.from_state(state["counts"])
         self.scale = None if state["scale"] is None else float(state["scale"])
         self.from_window = None if state["from_window"] is None else int(state["from_window"])
+        if renumbered and self.from_window is not None:
+            self.from_window = 1
         self._warned = self.from_window is not None

@@ -227,12 +227,13 @@ class Pipeline:
         """Continue from a checkpoint: ``tree_map`` holds the first ``windows`` windows, which a
         replay from the start passes over (neither measured nor fused again); the live
         daemon's restored map passes over none. The map takes the rig's heading sigma;
-        ``lidar_noise``: the checkpoint's LidarNoise.state (None: none was kept)."""
+        ``lidar_noise``: the checkpoint's LidarNoise.state (None: none was kept; the daemon's
+        windows are counted anew, ``windows`` 0: a sigma read applies from the first)."""
         tree_map.heading_sigma_deg = self.tree_map.heading_sigma_deg
         self.tree_map = tree_map
         self.resume_windows = windows
         if lidar_noise is not None:
-            self.lidar_noise.restore(lidar_noise)
+            self.lidar_noise.restore(lidar_noise, renumbered=windows == 0)
 
     def poll(self) -> int:
         """Fold the measurement results that are ready into the map, in window order (with a
