@@ -236,3 +236,34 @@ def test_a_stem_in_undergrowth_is_split_out_of_the_foliage_touching_it() -> None
             assert all(s.cluttered for s in hits["split"]) or hits["whole"]
     assert found["split"] >= 17 and found["whole"] <= 3
     assert false["stem"] <= 4 and false["shrub"] <= 4
+
+
+def test_a_stem_noisier_than_the_finder_allows_is_tested_on_its_geometric_circle() -> None:
+    """Range noise of 4.5 cm against the finder's 3 cm: on a noisy near-side arc the Kasa
+    radius runs 1-2 cm small, which puts the stem's own noise inside its circle. The column
+    check then tests the geometric circle of the column's points, and finds about half of the
+    stems (0.53 of 120; 0.13 with the Kasa circle alone); nothing that is no stem is found."""
+    hits = total = false = 0
+    rejections: Counter[str] = Counter()
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        stems: list[tuple[np.ndarray, float]] = []
+        while len(stems) < 12:
+            c = rng.uniform([-10, -10], [10, 10])
+            if np.hypot(*c) > 2 and all(np.hypot(*(c - s)) > 1.5 for s, _ in stems):
+                stems.append((c, rng.uniform(0.08, 0.3)))
+        pts = [visible_arc(rng, c, r, np.arange(0.4, 2.4, 0.06) + rng.uniform(0, 0.05),
+                           noise=0.045, step_deg=0.2) for c, r in stems]
+        g = rng.uniform(-12, 12, (20000, 2))
+        pts.append(np.column_stack([g, ground(*g.T) + rng.normal(0, 0.02, len(g))]))
+        xyz = np.concatenate(pts)
+        found = find_stems(xyz, np.broadcast_to(SENSOR, xyz.shape), ground(xyz[:, 0], xyz[:, 1]),
+                           LidarStemConfig(), rejections)
+        centres = np.array([(f.east_m, f.north_m) for f in found]).reshape(-1, 2)
+        truth = np.array([c for c, _ in stems])
+        total += len(stems)
+        hits += sum(bool(np.any(np.hypot(*(centres - c).T) < max(r, 0.1))) for c, r in stems)
+        false += sum(np.min(np.hypot(*(truth - f).T)) > 0.4 for f in centres)
+    assert hits / total > 0.4
+    assert false == 0
+    assert rejections["inner_circle_not_empty"] > 0  # the noise still costs some stems

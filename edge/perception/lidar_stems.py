@@ -18,7 +18,12 @@ stem when it passes shape and verticality checks:
 - a column: the circle's inside is empty (as inventory tools check), and most points of the
   column (0.8-1.9 m) near the leaning axis lie on its surface (allowing for about 3 degrees of
   lean error and taper) over at least ``min_column_span_m`` of height; a fragment of foliage
-  that happens to fit an arc does not continue up and down as a stem does.
+  that happens to fit an arc does not continue up and down as a stem does. Where points lie
+  inside the band's Kasa circle, the geometric least-squares circle of the column's points is
+  tested instead if its radius is larger: on a noisy partial arc Kasa's radius runs small
+  (1-2 cm at 4.5-6 cm of range noise), which puts a stem's own noise "inside". A smaller
+  geometric radius (a blob of foliage, whose Kasa circle already runs through it) is no reason
+  to test again.
 
 A cluster too wide for a stem (undergrowth against a stem links its leaves to the bark) is
 linked again at ``clutter_link_m`` and each part checked the same way (rejections counted as
@@ -39,6 +44,9 @@ import numpy as np
 
 from edge.components import link_components
 from edge.kasa import kasa_circle
+
+#: Gauss-Newton steps of the column check's geometric circle (from the band's Kasa circle)
+GEOMETRIC_ITERATIONS = 5
 
 
 @dataclass(frozen=True)
@@ -176,19 +184,46 @@ def _column_reason(
 ) -> tuple[str | None, np.ndarray]:
     """The column check of the circle (cx, cy, r, z: centre and radius m at height z m) on
     the leaning axis: the rejection reason (None where it passes) and the points on the
-    surface."""
+    surface. A circle whose inside is not empty is tested again as the geometric circle of the
+    column's points where that is larger (see the module doc)."""
     cx, cy, r, z_mid = circle
     near = (h >= c.column_check_low_m) & (h <= c.column_check_high_m)
     pts, h = pts[near], h[near]
     dz = pts[:, 2] - z_mid
-    off = np.hypot(pts[:, 0] - cx - lean[0] * dz, pts[:, 1] - cy - lean[1] * dz) - r
+    upright = pts[:, :2] - dz[:, None] * np.array(lean)
     tolerance = c.noise_factor * c.noise_m + c.lean_tolerance * np.abs(h - 1.3)
+    off = np.hypot(upright[:, 0] - cx, upright[:, 1] - cy) - r
+    if np.mean(off < -tolerance) > c.max_inside_fraction:
+        gx, gy, gr = _geometric_circle(upright, (cx, cy, r))
+        if gr > r:  # Kasa's radius ran small, as noise on a partial arc makes it
+            off = np.hypot(upright[:, 0] - gx, upright[:, 1] - gy) - gr
     on_surface = np.abs(off) <= tolerance
     if np.mean(off < -tolerance) > c.max_inside_fraction:
         return "inner_circle_not_empty", pts[on_surface]
     if on_surface.mean() < c.min_column_inliers or np.ptp(h[on_surface]) < c.min_column_span_m:
         return "not_a_column", pts[on_surface]
     return None, pts[on_surface]
+
+
+def _geometric_circle(xy: np.ndarray, start: tuple[float, float, float],
+                      iterations: int = GEOMETRIC_ITERATIONS) -> tuple[float, float, float]:
+    """The circle (cx, cy, r m) nearest points xy (N, 2) m in the geometric sense (least squares
+    of their radial distances), by Gauss-Newton from ``start``; ``start`` where the steps do not
+    give a finite circle of positive radius (fewer than three points, collinear points)."""
+    p = np.array(start, dtype=float)
+    if len(xy) < 3 or not np.all(np.isfinite(p)):
+        return start
+    for _ in range(iterations):
+        d = xy - p[:2]
+        dist = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-9)
+        jac = np.column_stack([-d / dist[:, None], -np.ones(len(xy))])
+        try:
+            p -= np.linalg.solve(jac.T @ jac, jac.T @ (dist - p[2]))
+        except np.linalg.LinAlgError:
+            return start
+    if not (np.all(np.isfinite(p)) and p[2] > 0):
+        return start
+    return float(p[0]), float(p[1]), float(p[2])
 
 
 def _drift(xy: np.ndarray, dz: np.ndarray) -> tuple[float, float]:
