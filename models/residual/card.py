@@ -8,6 +8,8 @@ Trees are matched to truth.csv as `edge evaluate` does (lat/lon, 0.5 m gate) wit
 the path. Figures (cm): MAE, RMSE, R2, MRE (%), bias, and the 95 % DBH coverage. The row
 "circle_fit" fuses every observation's uncorrected circle fit instead (the pipeline's robust
 circle fit before the short-arc debias, features' circle_fit_dbh_cm; same weights and sigmas).
+The row "paper_plain_median" is the residual-learning paper's uncorrected pipeline: its plain
+circle fit, median over each true tree's readings (paper_baseline; within --range too).
 
     python models/residual/card.py /tmp/pool/fixed_s104 ... --range 6 --out card.json
 
@@ -59,6 +61,24 @@ def figures(est: np.ndarray, true: np.ndarray, sig: np.ndarray | None = None) ->
     if sig is not None:
         out["coverage95"] = float(np.mean(np.abs(e) <= Z95 * sig))
     return out
+
+
+def paper_baseline(run: Path, config: EdgeConfig, cache: Path | None, range_m: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(estimate, true) DBH arrays (cm), one per true tree within range_m of the path: the
+    median of the paper's plain circle fit over the tree's readings (seeds/001's baseline with
+    its residual-median filter, uncorrected). The readings are grouped by their true tree
+    (dataset.rows_of), which favours this baseline: no reading is assigned to the wrong tree."""
+    from dataset import rows_of
+
+    far = {t.tree_id for t in read_truth(run / "truth.csv") if t.min_path_dist_m > range_m}
+    by_tree: dict[object, list] = {}
+    for r in rows_of(run, config, cache):
+        if r["tree_id"] not in far and np.isfinite(r.get("plain_circle_dbh_cm", np.nan)):
+            by_tree.setdefault(r["tree_id"], []).append(r)
+    est = [float(np.median([r["plain_circle_dbh_cm"] for r in rs])) for rs in by_tree.values()]
+    true = [float(rs[0]["true_dbh_cm"]) for rs in by_tree.values()]
+    return np.array(est), np.array(true)
 
 
 ARC_BINS_DEG = ((0.0, 120.0), (120.0, 150.0), (150.0, 360.0), (0.0, 360.0))
@@ -129,6 +149,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     pooled: dict[str, list] = {"circle": [], "off": [], "on": []}
     per_run: dict[str, dict] = {}
+    baseline = [paper_baseline(run, config, args.cache, args.range_m) for run in args.runs]
     for run in args.runs:
         truth = read_truth(run / "truth.csv")
         obs, site = cached_observations(run, config, args.cache)
@@ -153,6 +174,11 @@ def main(argv: list[str] | None = None) -> None:
     for key, label in (("circle", "circle_fit"), ("off", "uncorrected"), ("on", "corrected")):
         est, sig, true = (np.concatenate(v) for v in zip(*pooled[key], strict=True))
         table[label] = figures(est, true, sig)
+    est, true = (np.concatenate(v) for v in zip(*baseline, strict=True))
+    table["paper_plain_median"] = figures(est, true)
+    for label in ("uncorrected", "corrected"):
+        table[f"{label}_over_paper_plain_median"] = (
+            table[label]["mae_cm"] / table["paper_plain_median"]["mae_cm"])
     report = {"range_m": args.range_m, "runs": [r.name for r in args.runs], "trees": table,
               "per_run": per_run}
     text = json.dumps(report, indent=1)
