@@ -120,10 +120,12 @@ def test_covers_extrapolates_only_with_the_imu_and_a_short_horizon() -> None:
     # the next fix on the 10 Hz grid may be at or before it: wait for it
     assert not track.covers(last + 100_000_000)
     late = PoseTrack(GnssRig(LEVER), ImuRig((0, 0, 0), (0, 0, 0)), extrapolate_s=0.15)
-    for k in range(10):  # a 5 Hz receiver: the horizon, not the grid, limits
+    for k in range(10):  # a 5 Hz receiver, slower than the horizon: it waits for the next fix
         late.add_fix(T0 + k * 200_000_000, (0.0, 0.0, 0.0), np.eye(2) * 1e-4, 0.02)
-    late.add_attitude(T0 + 2_000_000_000, (1.0, 0.0, 0.0, 0.0))
-    assert late.covers(T0 + 1_950_000_000) and not late.covers(T0 + 1_960_000_000)
+    late.add_attitude(T0 + 2_100_000_000, (1.0, 0.0, 0.0, 0.0))
+    assert not late.covers(T0 + 1_810_000_000)
+    late.add_fix(T0 + 2_000_000_000, (0.0, 0.0, 0.0), np.eye(2) * 1e-4, 0.02)
+    assert late.covers(T0 + 1_950_000_000) and not late.covers(T0 + 2_010_000_000)
     short = PoseTrack(GnssRig(LEVER), ImuRig((0, 0, 0), (0, 0, 0)), extrapolate_s=0.0)
     drive(short)
     short.add_attitude(last + 50_000_000, (1.0, 0.0, 0.0, 0.0))
@@ -177,6 +179,38 @@ def test_trim_before_keeps_the_queries_after_it_and_bounds_the_buffers() -> None
     assert after.valid.all()
     assert not track.at(np.array([T0 + 1_000_000_000])).valid[0]  # forgotten
     assert track.trim_before(int(t[0])) == 0
+
+
+def test_a_1_hz_receiver_interpolates_between_the_fixes_around_a_rotation() -> None:
+    """At 1 Hz a rotation half a second after a fix would be extrapolated past max_gap_s (its
+    pose invalid) with a covariance grown by the unmodelled acceleration. It is deskewed with
+    the fix after it as well: the poses are those of the straight line between the two fixes,
+    valid, with the fixes' covariance, and the same whether later fixes came yet or not."""
+    def one_hz(seconds: int) -> PoseTrack:
+        track = PoseTrack(GnssRig((0.0, 0.0, 0.0)), ImuRig((0, 0, 0), (0, 0, 0)))
+        for k in range(seconds + 1):
+            track.add_fix(T0 + k * 1_000_000_000, (0.0, 1.0 * k, 0.0), np.eye(2) * 1e-4, 0.02)
+            track.add_heading(T0 + k * 1_000_000_000, 0.0)
+        for k in range(100 * seconds + 1):
+            track.add_attitude(T0 + k * 10_000_000, (1.0, 0.0, 0.0, 0.0))
+        return track
+
+    end = T0 + 5_700_000_000
+    t = np.linspace(end - 100_000_000, end, 20).astype(np.int64)
+    early, later = one_hz(5), one_hz(8)
+    assert not early.covers(end)  # the fix after it has not come
+    early.add_fix(T0 + 6_000_000_000, (0.0, 6.0, 0.0), np.eye(2) * 1e-4, 0.02)
+    early.add_heading(T0 + 6_000_000_000, 0.0)
+    assert early.covers(end)
+    with early.causal(end):
+        a = early.at(t)
+    with later.causal(end):
+        b = later.at(t)
+    assert a.valid.all()
+    np.testing.assert_allclose(a.p_site_base[:, 1], (t - T0) / 1e9, atol=1e-9)  # 1 m/s north
+    np.testing.assert_allclose(a.cov_en, np.broadcast_to(np.eye(2) * 1e-4, a.cov_en.shape))
+    np.testing.assert_array_equal(a.p_site_base, b.p_site_base)
+    np.testing.assert_array_equal(a.R_site_base, b.R_site_base)
 
 
 def test_causal_poses_do_not_depend_on_whether_the_next_fix_came_yet() -> None:

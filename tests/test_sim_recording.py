@@ -119,6 +119,8 @@ def test_bad_settings_raise_typed_errors(tmp_path):
         simulate(tmp_path, SimConfig(lane=5, seconds=1))
     with pytest.raises(InputError, match="seconds"):
         simulate(tmp_path, SimConfig(seconds=0))
+    with pytest.raises(InputError, match="gnss-hz"):
+        simulate(tmp_path, SimConfig(seconds=1, gnss_hz=0.1))
     rig = DEFAULT_RIG_TOML.replace('model = "VLP-16"', 'model = "HDL-32E"')
     with pytest.raises(ConfigError, match="VLP-16"):
         simulate(tmp_path, SimConfig(seconds=1, rig_toml=rig))
@@ -133,7 +135,7 @@ def test_the_simulate_command(tmp_path, capsys):
     cmd.register(parser.add_subparsers())
     args = parser.parse_args(["simulate", "--out", str(tmp_path), "--seconds", "0.6", "--seed",
                               "2", "--trees", "12", "--camera", "off", "--gnss", "single",
-                              "--lane", "1", "--quiet"])
+                              "--lane", "1", "--gnss-hz", "5", "--quiet"])
     assert args.func(args) == 0
     assert "wrote" in capsys.readouterr().out
     assert len(_rows(tmp_path / "truth.csv")) == 12
@@ -141,6 +143,7 @@ def test_the_simulate_command(tmp_path, capsys):
     gga = [m.sentence for m in iter_raw(tmp_path / "recording.mcap")
            if isinstance(m, NmeaSentence) and m.sentence[3:6] == b"GGA"]
     assert gga and all(s.split(b",")[6] == b"1" for s in gga)  # single-point fix quality
+    assert len(gga) == 3  # 0.6 s at 5 Hz
     bad = parser.parse_args(["simulate", "--out", str(tmp_path), "--lane", "9", "--quiet"])
     with pytest.raises(InputError):
         bad.func(bad)

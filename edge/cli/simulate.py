@@ -48,6 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the fix type the NMEA states (GGA quality, GST sigma) where it is not "
                         "--gnss's: e.g. --gnss rtk-float --gnss-claims rtk-fixed, a receiver "
                         "that says fixed while it drifts (default: --gnss)")
+    p.add_argument("--gnss-hz", type=float, default=10.0, metavar="HZ",
+                   help="GNSS fixes per second (default 10; 0.5-20)")
     p.add_argument("--camera", type=_on_off, default=True, metavar="on|off",
                    help="render camera frames (default on)")
     p.add_argument("--fps", type=float, default=10.0, help="camera frame rate (default 10)")
@@ -105,6 +107,7 @@ def run(args: argparse.Namespace) -> int:
         n_lanes=args.lanes,
         gnss_mode=args.gnss,
         gnss_claims=args.gnss_claims,
+        gnss_hz=args.gnss_hz,
         camera=args.camera,
         fps=args.fps,
         labels=args.labels,

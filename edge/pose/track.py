@@ -134,8 +134,10 @@ class PoseTrack:
             return True
         if t_ns - last > self._extrapolate_ns or not self._imu_attitude or len(t_fix) < 2:
             return False
-        # every fix up to t_ns is in: the next one on the receiver's grid is after t_ns
-        if last + int(t_fix[-1] - t_fix[-2]) <= t_ns:
+        period = int(t_fix[-1] - t_fix[-2])
+        # a receiver slower than the horizon: wait for the fix after t_ns (see causal); else
+        # every fix up to t_ns must be in: the next one on the receiver's grid is after t_ns
+        if period > self._extrapolate_ns or last + period <= t_ns:
             return False
         t_att, _ = self._attitudes.arrays()
         # an attitude after the rotation's last firing too (the packet stamped t_ns fires for
@@ -153,13 +155,29 @@ class PoseTrack:
         is deskewed with the fixes up to its end and the IMU-propagated newest of them, whether
         or not a later fix has arrived yet, so the poses it gets depend on the data, not on
         how the GNSS and LiDAR messages interleave (live, that differs from the recording by
-        milliseconds). ``covers`` says when every fix up to ``t_ns`` is in."""
+        milliseconds). ``covers`` says when every fix up to ``t_ns`` is in.
+
+        A receiver slower than ``extrapolate_s`` (its last period before ``t_ns`` longer: 5 Hz
+        and under with the default 0.15 s) would have the rotation extrapolated for up to a
+        whole period, past ``max_gap_s`` at 1 Hz (the pose then invalid), and with a covariance
+        grown by the unmodelled acceleration: there the block also takes the first fix after
+        ``t_ns``, and the poses are interpolated between the two fixes around the rotation, as
+        without an IMU (``covers`` waits for that fix)."""
         saved = self._upto
-        self._upto = t_ns if self._imu_attitude else None
+        self._upto = self._causal_end(t_ns) if self._imu_attitude else None
         try:
             yield
         finally:
             self._upto = saved
+
+    def _causal_end(self, t_ns: int) -> int:
+        """The newest fix time (ns) a rotation ending at ``t_ns`` is deskewed with: ``t_ns``, or
+        for a receiver slower than the horizon the first fix after it (see causal)."""
+        t_fix, _ = self._fixes.arrays()
+        k = int(np.searchsorted(t_fix, t_ns, side="right"))  # the fixes at or before t_ns
+        if 2 <= k < len(t_fix) and int(t_fix[k - 1] - t_fix[k - 2]) > self._extrapolate_ns:
+            return int(t_fix[k])
+        return t_ns
 
     def trim_before(self, t_ns: int) -> int:
         """Forget the samples older than ``t_ns`` (int64 ns) that no query at or after it

@@ -70,6 +70,7 @@ class SimConfig:
     return_mode: Literal["strongest", "last", "dual"] = "strongest"
     heading_bias_deg: float | None = None
     gnss_claims: GnssModeName | None = None  # the fix type the NMEA states (None: gnss_mode)
+    gnss_hz: float = 10.0  # fixes per second (GGA, RMC, GST and HDT each epoch)
     stops: bool = True
     dbh_mean_cm: float = 28.0
     dbh_sd_cm: float = 12.0
@@ -110,6 +111,8 @@ def _validate(cfg: SimConfig) -> None:
         raise InputError(
             f"--lane {cfg.lane} does not exist: the plot has lanes 0..{cfg.n_lanes - 1}"
         )
+    if not 0.5 <= cfg.gnss_hz <= 20.0:
+        raise InputError(f"--gnss-hz must be within 0.5-20, got {cfg.gnss_hz:g}")
     for flag, name in (("--gnss", cfg.gnss_mode), ("--gnss-claims", cfg.gnss_claims)):
         if name is not None and name not in GNSS_MODES:
             raise InputError(f"{flag} {name!r} unknown; use one of {', '.join(GNSS_MODES)}")
@@ -151,6 +154,7 @@ class _Sensors:
             self.gnss = GnssSimulator(
                 traj, scene.origin_llh, lever, cfg.start_ns, cfg.seconds,
                 generator(s, "gnss", lane), mode=cfg.gnss_mode, claims=cfg.gnss_claims,
+                rate_hz=cfg.gnss_hz,
                 heading_sigma_deg=rig.gnss.heading_sigma_deg if rig.gnss else 0.2,
                 heading_bias_deg=cfg.heading_bias_deg,
             )
