@@ -1,4 +1,4 @@
-"""Simulated GNSS receiver: NMEA 0183 GGA, RMC, GST, HDT and VTG at 10 Hz.
+"""Simulated GNSS receiver: NMEA 0183 GGA, RMC, GST, HDT and VTG at 10 Hz (``rate_hz``).
 
 Position errors (site ENU metres, per axis) are white noise plus a first-order Gauss-Markov bias
 (``b[k+1] = phi b[k] + sqrt(1 - phi^2) sigma_b w``, ``phi = exp(-dt / tau)``, started in its

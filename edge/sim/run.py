@@ -70,7 +70,7 @@ class SimConfig:
     return_mode: Literal["strongest", "last", "dual"] = "strongest"
     heading_bias_deg: float | None = None
     gnss_claims: GnssModeName | None = None  # the fix type the NMEA states (None: gnss_mode)
-    gnss_hz: float = 10.0  # fixes per second (GGA, RMC, GST and HDT each epoch)
+    gnss_hz: float = 10.0  # epochs per second (GGA, RMC, GST, HDT and VTG each)
     stops: bool = True
     dbh_mean_cm: float = 28.0
     dbh_sd_cm: float = 12.0
