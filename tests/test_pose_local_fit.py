@@ -158,3 +158,16 @@ def test_fixes_that_jitter_more_than_their_fix_claims_are_merged_as_float(drives
     assert claimed["scans_fix_jitter_over_sigma"] > 0
     assert claimed["windows_track_fit"] == honest["windows_track_fit"] > 0
     assert honest["scans_fix_jitter_over_sigma"] == 0  # its sigma tells: the float branch
+
+
+def test_a_1_hz_receiver_has_its_rotations_interpolated_and_merged(tmp_path):
+    """RTK fixed at 1 Hz over 4 s (40 rotations): a rotation waits for the fix after it and is
+    interpolated between the two, so only those before the first fix and over half a second
+    after the last one go without a pose (extrapolated a whole period, 17 went, and each
+    sweep was measured alone: its covariance grown past the fixed branch's 3 cm)."""
+    simulate(tmp_path, SimConfig(seed=31, seconds=4.0, camera=False, gnss_hz=1.0,
+                                 progress=False))
+    counters = _replay(tmp_path / "recording.mcap").lidar.counters
+    assert counters["rotations"] == 40
+    assert counters["no_pose"] <= 10
+    assert counters["windows"] < 0.6 * counters["scans"]  # five sweeps a window
