@@ -193,12 +193,14 @@ def _column_reason(
     upright = pts[:, :2] - dz[:, None] * np.array(lean)
     tolerance = c.noise_factor * c.noise_m + c.lean_tolerance * np.abs(h - 1.3)
     off = np.hypot(upright[:, 0] - cx, upright[:, 1] - cy) - r
-    if np.mean(off < -tolerance) > c.max_inside_fraction:
+    inside = np.mean(off < -tolerance) > c.max_inside_fraction
+    if inside:
         gx, gy, gr = _geometric_circle(upright, (cx, cy, r))
         if gr > r:  # Kasa's radius ran small, as noise on a partial arc makes it
             off = np.hypot(upright[:, 0] - gx, upright[:, 1] - gy) - gr
+            inside = np.mean(off < -tolerance) > c.max_inside_fraction
     on_surface = np.abs(off) <= tolerance
-    if np.mean(off < -tolerance) > c.max_inside_fraction:
+    if inside:
         return "inner_circle_not_empty", pts[on_surface]
     if on_surface.mean() < c.min_column_inliers or np.ptp(h[on_surface]) < c.min_column_span_m:
         return "not_a_column", pts[on_surface]

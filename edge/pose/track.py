@@ -135,8 +135,8 @@ class PoseTrack:
         if t_ns - last > self._extrapolate_ns or not self._imu_attitude or len(t_fix) < 2:
             return False
         period = int(t_fix[-1] - t_fix[-2])
-        # a receiver slower than the horizon: wait for the fix after t_ns (see causal); else
-        # every fix up to t_ns must be in: the next one on the receiver's grid is after t_ns
+        # slower than the horizon: wait for the fix after t_ns (causal); else every fix up to
+        # t_ns must be in: the next one on the receiver's grid is after t_ns
         if period > self._extrapolate_ns or last + period <= t_ns:
             return False
         t_att, _ = self._attitudes.arrays()
@@ -155,14 +155,10 @@ class PoseTrack:
         is deskewed with the fixes up to its end and the IMU-propagated newest of them, whether
         or not a later fix has arrived yet, so the poses it gets depend on the data, not on
         how the GNSS and LiDAR messages interleave (live, that differs from the recording by
-        milliseconds). ``covers`` says when every fix up to ``t_ns`` is in.
-
-        A receiver slower than ``extrapolate_s`` (its last period before ``t_ns`` longer: 5 Hz
-        and under with the default 0.15 s) would have the rotation extrapolated for up to a
-        whole period, past ``max_gap_s`` at 1 Hz (the pose then invalid), and with a covariance
-        grown by the unmodelled acceleration: there the block also takes the first fix after
-        ``t_ns``, and the poses are interpolated between the two fixes around the rotation, as
-        without an IMU (``covers`` waits for that fix)."""
+        milliseconds). ``covers`` says when every fix up to ``t_ns`` is in. For a receiver
+        slower than ``extrapolate_s`` (5 Hz and under), which would be extrapolated a whole
+        period (past ``max_gap_s`` at 1 Hz), the block also takes the first fix after ``t_ns``
+        and ``covers`` waits for it: the poses are interpolated, as without an IMU."""
         saved = self._upto
         self._upto = self._causal_end(t_ns) if self._imu_attitude else None
         try:
