@@ -21,16 +21,21 @@ T0_NS = 1_780_000_000_000_000_000
 RATE_HZ = 10.0
 
 
-def _float_track(seed: int, seconds: float = 40.0):
-    """A vehicle accelerating along a gentle curve, seen through RTK-float fixes (the
-    simulator's white noise plus Gauss-Markov drift): times (N,) ns, truth and fixes (N, 2) m."""
+def _path(t_s: np.ndarray) -> np.ndarray:
+    """(N, 2) east/north (m) of a vehicle accelerating along a gentle curve at ``t_s`` (s)."""
+    return np.stack([1.0 * t_s + 0.02 * t_s**2, 0.3 * np.sin(t_s / 6.0)], axis=1)
+
+
+def _float_track(seed: int, seconds: float = 40.0, rate_hz: float = RATE_HZ):
+    """The path seen through RTK-float fixes (the simulator's white noise plus Gauss-Markov
+    drift): times (N,) ns, truth and fixes (N, 2) m."""
     rng = np.random.default_rng(seed)
-    n = int(seconds * RATE_HZ)
-    t_s = np.arange(n) / RATE_HZ
-    truth = np.stack([1.0 * t_s + 0.02 * t_s**2, 0.3 * np.sin(t_s / 6.0)], axis=1)
+    n = int(seconds * rate_hz)
+    t_s = np.arange(n) / rate_hz
+    truth = _path(t_s)
     mode = GNSS_MODES["rtk-float"]
     err = rng.standard_normal((n, 2)) * np.asarray(mode.white_m[:2]) + gauss_markov(
-        rng, n, 1 / RATE_HZ, mode.tau_s, np.asarray(mode.gm_m[:2]))
+        rng, n, 1 / rate_hz, mode.tau_s, np.asarray(mode.gm_m[:2]))
     return T0_NS + (t_s * 1e9).astype(np.int64), truth, truth + err
 
 
@@ -99,6 +104,37 @@ def test_the_fit_reads_only_the_fixes_up_to_its_end():
     assert whole is not None and upto is not None
     np.testing.assert_array_equal(whole.coef, upto.coef)
     assert fit_track(t[:5], fixes[:5], int(t[4]), span_s=2.0) is None  # too few fixes
+
+
+def test_a_1_hz_fit_takes_five_fixes_up_to_the_one_after_the_sweeps():
+    """At 1 Hz two seconds hold two fixes: no fit. Taking the five newest fixes and running up
+    to the fix after the sweeps (the one a slow receiver's deskew waits for), the fit places
+    five sweeps 0.1 s apart relative to each other better than the fixes interpolated between
+    (which move them with the next fix's jitter) and than the same fit ending at the sweeps
+    (extrapolated up to a period)."""
+    rel = {"interpolated": [], "fit": [], "fit_to_sweeps": []}
+    predicted = []
+    for seed in range(8):
+        t, _, fixes = _float_track(seed, rate_hz=1.0)
+        for j in range(6, len(t)):
+            assert fit_track(t, fixes, int(t[j]), span_s=2.0, min_fixes=5) is None
+            fit = fit_track(t, fixes, int(t[j]), span_s=2.0, min_fixes=5, max_span_s=10.0)
+            assert fit is not None and fit.t_ref_ns == t[j]
+            for phase_ns in (200_000_000, 500_000_000, 800_000_000):  # the sweeps' end
+                end = int(t[j]) - phase_ns
+                mids = end - 50_000_000 - 100_000_000 * np.arange(5)[::-1]
+                true = _path((mids - T0_NS) * 1e-9)
+                to_sweeps = fit_track(t, fixes, end, span_s=2.0, min_fixes=5, max_span_s=10.0)
+                assert to_sweeps is not None
+                between = np.stack([np.interp(mids, t, fixes[:, i]) for i in range(2)], axis=1)
+                rel["interpolated"].append(_relative(between - true))
+                rel["fit"].append(_relative(fit.at(mids) - true))
+                rel["fit_to_sweeps"].append(_relative(to_sweeps.at(mids) - true))
+                predicted.append(fit.relative_sigma_m(mids))
+    rms = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in rel.items()}
+    assert rms["fit"] < 0.85 * rms["interpolated"]  # measured 0.76
+    assert rms["fit"] < 0.8 * rms["fit_to_sweeps"]  # 0.66
+    assert float(np.median(predicted)) < 0.01  # such windows pass the 1 cm gate
 
 
 @pytest.fixture(scope="module")
@@ -171,3 +207,22 @@ def test_a_1_hz_receiver_has_its_rotations_interpolated_and_merged(tmp_path):
     assert counters["rotations"] == 40
     assert counters["no_pose"] <= 10
     assert counters["windows"] < 0.6 * counters["scans"]  # five sweeps a window
+
+
+def test_a_1_hz_float_receiver_has_its_sweeps_merged_through_the_fit(tmp_path):
+    """10 s at 1 Hz: under RTK float the track fit of the five newest fixes, up to the fix after
+    the rotation, places windows of sweeps (57 windows of 92 scans; the 2 s span held two
+    fixes: every sweep was measured alone). RTK fixed at 1 Hz is merged as it is: the second
+    differences of its second-long epochs hold the vehicle's change of acceleration, which
+    read as a jitter over its sigma would take 10 of its scans as float."""
+    counters = {}
+    for mode in ("rtk-float", "rtk-fixed"):
+        simulate(tmp_path / mode, SimConfig(seed=33, seconds=10.0, camera=False, gnss_mode=mode,
+                                            gnss_hz=1.0, progress=False))
+        counters[mode] = _replay(tmp_path / mode / "recording.mcap").lidar.counters
+    floating = counters["rtk-float"]
+    assert floating["windows_track_fit"] > 0
+    assert floating["windows"] < 0.7 * floating["scans"]
+    fixed = counters["rtk-fixed"]
+    assert fixed["scans_fix_jitter_over_sigma"] == 0
+    assert fixed["windows"] < 0.3 * fixed["scans"]

@@ -38,14 +38,18 @@ class LidarConfig:
     ``window_scans`` sweeps are merged into one window as they are while the GNSS horizontal
     sigma is at most ``merge_max_pose_sigma_m``: an RTK-fixed pose moves by millimetres between
     sweeps (unless the fixes jitter from epoch to epoch by over twice that sigma, TrackFit's
-    ``epoch_sigma_m``: a receiver that claims a fix it does not have is taken as float). An
+    ``epoch_sigma_m``: a receiver that claims a fix it does not have is taken as float; not
+    checked at 1 Hz, see ``JITTER_CHECK_MAX_EPOCH_S``). An
     RTK-float or single fix jitters by centimetres within half a second, which would blur a
     stem merged from several sweeps. Such sweeps are merged after their relative offsets
     are taken from a quadratic fit of the last ``track_fit_span_s`` of antenna fixes
     (edge.pose.local_fit) instead of the raw fixes, where that fit places them relative to each
     other to within ``merge_max_relative_sigma_m`` (its own 1-sigma under the fixes' scatter
     about it); where it does not (a single fix's decimetre jitter, a track too short), they are
-    measured one by one. ``track_fit_span_s`` 0 turns the fit off.
+    measured one by one. ``track_fit_span_s`` 0 turns the fit off. A receiver slower than the
+    pose track's extrapolation horizon (5 Hz and under) has its fit run up to the fix after the
+    rotation and take at least its five newest fixes, within ``track_fit_max_span_s``: at 1-2
+    Hz the span holds too few.
 
     ``range_sigma_from_fits``: where the stem fits read the LiDAR quieter than the rig's range
     sigma, measure the rest of the run with the sigma they read (edge.pipeline.lidar_noise;
@@ -57,6 +61,7 @@ class LidarConfig:
     window_scans: int = 5
     merge_max_pose_sigma_m: float = 0.03
     track_fit_span_s: float = 2.0
+    track_fit_max_span_s: float = 10.0
     merge_max_relative_sigma_m: float = 0.01
     pose_wait_s: float = 2.0
     range_sigma_from_fits: bool = True
@@ -107,6 +112,14 @@ class Window:
 
 class LidarIntake:
     """Data packets in, windows out (``push`` returns the windows it completed)."""
+
+    #: fixes a slow receiver's track fit takes at least (the fewest a quadratic with a scatter
+    #: takes: 4 s at 1 Hz; more placed 5-scan windows worse on simulated 1-2 Hz drives, the
+    #: vehicle's motion over the longer span being less of a quadratic)
+    SLOW_FIT_FIXES = 5
+    #: the longest fix spacing (s) the fixes' jitter check runs at: 2 Hz (at 1 Hz it read 40
+    #: of 592 RTK-fixed scans of a simulated drive as jittering)
+    JITTER_CHECK_MAX_EPOCH_S = 0.6
 
     def __init__(self, rig: LidarRig, track: PoseTrack, ground: GroundMap, config: LidarConfig):
         self.rig = rig
@@ -231,8 +244,11 @@ class LidarIntake:
         fit = self._track_fit(t_last_ns)
         if pose_sigma_m <= cfg.merge_max_pose_sigma_m:
             # unless the fixes jitter from epoch to epoch by more than twice their sigma (a
-            # receiver that says RTK fixed while it wanders as float): then as for float
-            if fit is None or fit.epoch_sigma_m <= 2.0 * pose_sigma_m:
+            # receiver that says RTK fixed while it wanders as float): then as for float. Not
+            # with epochs over JITTER_CHECK_MAX_EPOCH_S apart, where the vehicle's own change of
+            # acceleration moves the fixes' second differences by centimetres
+            if fit is None or fit.epoch_s > self.JITTER_CHECK_MAX_EPOCH_S or \
+                    fit.epoch_sigma_m <= 2.0 * pose_sigma_m:
                 return True, None
             self.counters["scans_fix_jitter_over_sigma"] += 1
         if fit is None:
@@ -242,10 +258,19 @@ class LidarIntake:
         return fit.relative_sigma_m(mids) <= cfg.merge_max_relative_sigma_m, fit
 
     def _track_fit(self, t_end_ns: int) -> TrackFit | None:
-        if self.config.track_fit_span_s <= 0:
+        """The track fit for the rotation ending at ``t_end_ns``: of the fixes up to it, or for
+        a slow receiver up to the fix after it (the one its deskew waited for, so the fit is
+        interpolated, not extrapolated by up to a period) and at least the ``SLOW_FIT_FIXES``
+        newest of them (within ``track_fit_max_span_s``)."""
+        cfg = self.config
+        if cfg.track_fit_span_s <= 0:
             return None
         t, enu, _, _ = self.track.fixes()
-        return fit_track(t, enu, t_end_ns, self.config.track_fit_span_s)
+        end = self.track.causal_end(t_end_ns)
+        if end == t_end_ns:
+            return fit_track(t, enu, t_end_ns, cfg.track_fit_span_s)
+        return fit_track(t, enu, end, cfg.track_fit_span_s, min_fixes=self.SLOW_FIT_FIXES,
+                         max_span_s=cfg.track_fit_max_span_s)
 
     def _relative_offsets(self, scans: list[Scan]) -> np.ndarray | None:
         """(k, 2) east/north (m) to add to each scan so that they sit relative to each other

@@ -27,13 +27,14 @@ class TrackFit:
     epoch-to-epoch 1-sigma per axis (m), read from their second differences (robust: their
     median absolute deviation; the vehicle's motion, smooth over a tenth of a second, drops out
     of them, a steady acceleration with their median, where the fit's scatter also holds what a
-    quadratic misses of a stop or a turn)."""
+    quadratic misses of a stop or a turn). ``epoch_s``: the fixes' median spacing (s)."""
 
     t_ref_ns: int
     coef: np.ndarray  # (degree + 1, 2), highest power first
     unit_cov: np.ndarray  # (degree + 1, degree + 1)
     sigma_m: float
     epoch_sigma_m: float = 0.0
+    epoch_s: float = 0.0
 
     def _design(self, t_ns: np.ndarray) -> np.ndarray:
         s = (np.asarray(t_ns, np.int64) - self.t_ref_ns).astype(float) * 1e-9
@@ -54,15 +55,22 @@ class TrackFit:
 
 
 def fit_track(t_ns: np.ndarray, en_m: np.ndarray, t_end_ns: int, span_s: float,
-              degree: int = 2, min_fixes: int = 8) -> TrackFit | None:
+              degree: int = 2, min_fixes: int = 8,
+              max_span_s: float | None = None) -> TrackFit | None:
     """Fit the fixes ``t_ns`` (N,) int64, ``en_m`` (N, 2) site east/north (m) that lie in
     [t_end - span, t_end] (only those: the same fit however many later fixes have come in).
-    None with fewer than ``min_fixes`` of them or fewer than degree + 3."""
+    Where that span holds fewer than ``min_fixes`` (a slow receiver), the newest ``min_fixes``
+    fixes up to t_end instead, if they lie within ``max_span_s`` (None: never). None with fewer
+    than ``min_fixes`` fixes or fewer than degree + 3."""
     t_ns = np.asarray(t_ns, np.int64)
+    need = max(min_fixes, degree + 3)
     lo = int(np.searchsorted(t_ns, t_end_ns - round(span_s * 1e9), side="left"))
     hi = int(np.searchsorted(t_ns, t_end_ns, side="right"))
+    if hi - lo < need and max_span_s is not None and hi >= need and \
+            int(t_ns[hi - need]) >= t_end_ns - round(max_span_s * 1e9):
+        lo = hi - need
     n = hi - lo
-    if n < max(min_fixes, degree + 3):
+    if n < need:
         return None
     s = (t_ns[lo:hi] - t_end_ns).astype(float) * 1e-9
     a = np.vander(s, degree + 1)
@@ -75,4 +83,5 @@ def fit_track(t_ns: np.ndarray, en_m: np.ndarray, t_end_ns: int, span_s: float,
     second = y[2:] - 2.0 * y[1:-1] + y[:-2]
     spread = np.abs(second - np.median(second, axis=0))
     epoch_sigma = float(np.median(spread) / (0.6745 * np.sqrt(6.0)))
-    return TrackFit(int(t_end_ns), coef, np.linalg.inv(a.T @ a), sigma, epoch_sigma)
+    return TrackFit(int(t_end_ns), coef, np.linalg.inv(a.T @ a), sigma, epoch_sigma,
+                    float(np.median(np.diff(s))))

@@ -160,15 +160,16 @@ class PoseTrack:
         period (past ``max_gap_s`` at 1 Hz), the block also takes the first fix after ``t_ns``
         and ``covers`` waits for it: the poses are interpolated, as without an IMU."""
         saved = self._upto
-        self._upto = self._causal_end(t_ns) if self._imu_attitude else None
+        self._upto = self.causal_end(t_ns) if self._imu_attitude else None
         try:
             yield
         finally:
             self._upto = saved
 
-    def _causal_end(self, t_ns: int) -> int:
+    def causal_end(self, t_ns: int) -> int:
         """The newest fix time (ns) a rotation ending at ``t_ns`` is deskewed with: ``t_ns``, or
-        for a receiver slower than the horizon the first fix after it (see causal)."""
+        for a receiver slower than the horizon the first fix after it (see causal), which
+        ``covers`` has waited for."""
         t_fix, _ = self._fixes.arrays()
         k = int(np.searchsorted(t_fix, t_ns, side="right"))  # the fixes at or before t_ns
         if 2 <= k < len(t_fix) and int(t_fix[k - 1] - t_fix[k - 2]) > self._extrapolate_ns:
