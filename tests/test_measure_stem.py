@@ -334,3 +334,46 @@ def test_a_stem_split_out_of_foliage_books_the_clutter_stage():
     noise, noise_marked = filter_noise(obs), filter_noise(marked)
     assert noise_marked[2, 2] == pytest.approx(noise[2, 2] + s**2)
     assert np.all(np.diag(noise_marked)[:2] > np.diag(noise)[:2])
+
+
+def test_the_ground_maps_error_moves_a_leaning_stems_centre_along_its_lean():
+    """The ground a stem's breast height is measured from (the ground map's, StemPoints.ground_z)
+    errs by ground_sigma_m (0.15 m) out to 10 m, more from further (edge.measure.uncertainty,
+    ground). Measured again with that ground 0.3 m higher and lower, a stem leaning 0.25 (14
+    deg) has its centre moved by 0.25 x 0.3 m along the lean; the budget books that lean times
+    the sigma, systematic; a vertical stem books almost nothing of it in its position."""
+    exact = dataclasses.replace(CLEAN, pose_bias_sigma_m=0.0, pose_noise_sigma_m=0.0,
+                                heading_sigma_rad=0.0, extrinsic_xyz_m=(0.0, 0.0, 0.0),
+                                extrinsic_rpy_rad=(0.0, 0.0, 0.0))
+    cfg = MeasureConfig()
+    rng = np.random.default_rng(8)
+    moved, booked, vertical = [], [], []
+    for _ in range(40):
+        points, _ = synth_stem(rng, "circle", exact)
+        a = rng.uniform(0, 2 * np.pi)
+        lean = 0.25 * np.array([np.cos(a), np.sin(a)])
+        xyz = points.xyz.copy()
+        xyz[:, :2] += (xyz[:, 2] - (points.ground_z + 1.3))[:, None] * lean
+        leaning = dataclasses.replace(points, xyz=xyz, lean=(lean[0], lean[1]))
+        obs = [measure_stem(dataclasses.replace(leaning, ground_z=points.ground_z + dz))
+               for dz in (-0.3, 0.0, 0.3)]
+        upright = measure_stem(points)
+        if not all(isinstance(o, StemObservation) for o in (*obs, upright)):
+            continue
+        shift = np.array([obs[2].east_m - obs[0].east_m, obs[2].north_m - obs[0].north_m]) / 0.6
+        moved.append(shift - lean)
+        sigma = unc.ground_map_sigma_m(obs[1].range_m, cfg.ground_sigma_m,
+                                       cfg.ground_sigma_onset_m, cfg.ground_sigma_efold_m)
+        assert sigma >= cfg.ground_sigma_m
+        # per-axis rms of the rank-one l l^T sigma^2, all of it in the systematic part
+        fitted = np.array([obs[1].features["lean_east"], obs[1].features["lean_north"]])
+        booked.append(obs[1].position_budget["ground"] / (np.linalg.norm(fitted) * sigma
+                                                          / np.sqrt(2)))
+        assert obs[1].budget["ground"] == pytest.approx(cfg.taper_cm_per_m * sigma)
+        vertical.append(upright.position_budget["ground"] / sigma)
+    assert len(moved) >= 30
+    # the centre follows the lean, to a fifth of it (measured 0.027 of 0.25: bands 0.6 m
+    # apart hold other points); the old ground (no term) would have booked none of it
+    assert np.median(np.linalg.norm(moved, axis=1)) < 0.05
+    np.testing.assert_allclose(booked, 1.0, rtol=1e-9)
+    assert np.median(vertical) < 0.03  # a fitted lean of a few hundredths

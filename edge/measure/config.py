@@ -31,6 +31,12 @@ class MeasureConfig:
     ground_outer_radius_m: float = 1.5  # ... and ends this far from the rough stem centre
     ground_min_points: int = 3
     ground_quantile: float = 0.10  # low quantile of the annulus heights taken as ground
+    # the ground map's height 1-sigma under a stem (the ground_z the finder hands over): this
+    # out to ground_sigma_onset_m of range, growing e-fold every ground_sigma_efold_m beyond
+    # (edge.measure.uncertainty, "ground")
+    ground_sigma_m: float = 0.15
+    ground_sigma_onset_m: float = 10.0
+    ground_sigma_efold_m: float = 8.0
     # --- stem points: largest cluster linked within max(eps, sigmas x range sigma) ---
     cluster_eps_m: float = 0.10
     cluster_eps_sigmas: float = 3.0

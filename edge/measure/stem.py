@@ -286,7 +286,7 @@ def measure_stem(
     var["footprint"] = unc.FOOTPRINT_COMMON * v_edge
     var["fit"] = float((w * s_fit) @ corr @ (w * s_fit))
     shape_sub = c_shape[np.ix_(idx, idx)]
-    var["shape"] = float(w @ shape_sub @ w) + (cfg.taper_cm_per_m * ground_sigma) ** 2
+    var["shape"] = float(w @ shape_sub @ w)
     outline_var = np.einsum("i,kij,j->k", w, c_outline[:, idx][:, :, idx], w)
     # candidates that agree less well than their sigmas say are evidence of a model discrepancy
     # beyond the prior (PDG scale factor S^2 = chi2 / dof where > 1). S^2 scales the whole
@@ -326,6 +326,11 @@ def measure_stem(
     pose_rand, pose_sys = unc.pose_terms(points.pose_cov_en, points.pose_bias_cov_en,
                                          points.heading_sigma_rad, view, range_m)
     cov["pose"] = pose_rand + pose_sys
+    if not ground_measured:
+        ground_sigma = unc.ground_map_sigma_m(range_m, cfg.ground_sigma_m,
+                                              cfg.ground_sigma_onset_m, cfg.ground_sigma_efold_m)
+    var["ground"], cov["ground"] = unc.ground_terms(ground_sigma, fit.params[3:5],
+                                                    cfg.taper_cm_per_m)
 
     # --- features and correction ----------------------------------------------------------------
     by_name = {c.name: c.dbh_cm for c in candidates}
@@ -374,9 +379,9 @@ def measure_stem(
 
     random_d = var["lidar"] + var["fit"] + var["segmentation"]
     sys_d = (var["footprint"] + var["clutter"] + var["shape"] + var["extrinsic"] + var["pose"]
-             + var["correction"])
+             + var["ground"] + var["correction"])
     cov_random = cov["lidar"] + cov["fit"] + cov["segmentation"] + pose_rand
-    cov_sys = cov["shape"] + cov["clutter"] + cov["extrinsic"] + pose_sys
+    cov_sys = cov["shape"] + cov["clutter"] + cov["extrinsic"] + cov["ground"] + pose_sys
     return StemObservation(
         t_ns=int(points.t_ns),
         east_m=float(centre[0]),

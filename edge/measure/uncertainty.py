@@ -38,6 +38,18 @@ Stages (the names of StemObservation.budget / position_budget):
   taper times the ground-height sigma; and the shape share of the candidates' disagreement
   beyond their sigmas (S^2 = chi2 / dof > 1 scales w^T (C_noise + C_shape) w: the excess is split
   between fit and shape in the proportion of those two parts). These stay common to every reading.
+- ground: the ground height the breast height is measured from. From the ground map (the
+  finder's ground_z) its 1-sigma is ground_sigma_m (0.15 m) out to ground_sigma_onset_m (10 m)
+  of range, growing e-fold every ground_sigma_efold_m (8 m) beyond: a VLP-16 sees the ground
+  beyond about 10 m only at grazing angles, past undergrowth that hides it, so cells seen from
+  afar read too high. On 31 simulated drives (lean up to 15 deg, tall undergrowth) the readings'
+  ground erred by 0.12-0.17 m rms at 3-9 m, 0.18-0.29 at 9-15 m, 0.31-0.44 at 15-21 m and
+  0.55-0.86 at 21-27 m (the map's error by the reading's range, not its own scatter, which does
+  not show a bias every scan of a cell shares). From the stem's own annulus (local_ground) the
+  robust spread of its lowest points. It moves a leaning stem's breast-height centre by the
+  lean (dx/dz of the fit) times that sigma, and the DBH by the taper times it. Systematic: a
+  stem's readings share the map's cells (the fusion's floor weighs the nearer readings' smaller
+  sigmas in as the filter weighs their readings).
 - extrinsic: rig calibration: lever-arm sigmas and the yaw sigma times the stem's range across the
   line of sight, roll/pitch times the height difference; DBH only through the height error (taper).
 - segmentation: sigma_DBH = seg_dbh_gain x (1 - IoU) x DBH and sigma_pos = seg_pos_gain x (1 -
@@ -57,8 +69,8 @@ Stages (the names of StemObservation.budget / position_budget):
 - correction: the Corrector's own sigma (0 for the identity).
 
 Random between scans: lidar, fit, segmentation, the non-bias part of pose. Systematic (common to all
-scans of a tree): footprint, clutter, shape, extrinsic, pose bias and heading, correction; shape's
-outline harmonics common to the scans from one view direction only.
+scans of a tree): footprint, clutter, shape, extrinsic, pose bias and heading, ground,
+correction; shape's outline harmonics common to the scans from one view direction only.
 """
 
 from __future__ import annotations
@@ -73,6 +85,8 @@ __all__ = [
     "STAGES",
     "excess_residual_m",
     "extrinsic_terms",
+    "ground_map_sigma_m",
+    "ground_terms",
     "pose_terms",
     "psd",
     "segmentation_terms",
@@ -84,8 +98,8 @@ __all__ = [
 #: the share of the footprint widening's variance common to a stem's readings (module doc)
 FOOTPRINT_COMMON = 0.5
 
-STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "clutter", "pose", "fit", "shape",
-          "correction")
+STAGES = ("lidar", "footprint", "extrinsic", "segmentation", "clutter", "pose", "ground", "fit",
+          "shape", "correction")
 
 #: the outline harmonics k of the shape prior (config shape_harmonic_rms) and of the tables' columns
 SHAPE_HARMONICS = (2, 3, 4, 5)
@@ -221,6 +235,21 @@ def pose_terms(
     random = psd(total - bias)
     systematic = psd(bias) + view_cov(view_dir, 0.0, range_m * heading_sigma_rad)
     return random, systematic
+
+
+def ground_map_sigma_m(range_m: float, sigma_m: float, onset_m: float, efold_m: float) -> float:
+    """The ground map's height 1-sigma (m) under a stem read from ``range_m`` (m): ``sigma_m``
+    out to ``onset_m``, growing e-fold every ``efold_m`` beyond (module doc, ground)."""
+    return sigma_m * float(np.exp(max(0.0, range_m - onset_m) / efold_m))
+
+
+def ground_terms(ground_sigma_m: float, lean: np.ndarray,
+                 taper_cm_per_m: float) -> tuple[float, np.ndarray]:
+    """(DBH variance cm^2, position covariance m^2) of a ground height error of 1-sigma
+    ``ground_sigma_m`` (m): the breast height moves by it, the centre of a stem leaning by
+    ``lean`` (2,) (dx/dz, dy/dz) along the lean, the DBH along the taper."""
+    lean = np.asarray(lean, float)
+    return (taper_cm_per_m * ground_sigma_m) ** 2, ground_sigma_m**2 * np.outer(lean, lean)
 
 
 def segmentation_terms(
