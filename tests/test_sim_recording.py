@@ -85,6 +85,29 @@ def test_lanes_share_the_forest_and_draw_their_own_noise(lanes):
     assert gga_a != gga_c  # ... but its own position and errors
 
 
+def test_a_calibration_error_moves_the_lidar_and_nothing_else(lanes, tmp_path):
+    """SimConfig.calibration_error mounts the LiDAR off its stated pose by an error drawn from
+    the rig's sigmas: the same drive's GNSS stream, truth and written rig.toml are unchanged
+    (the rig file states the nominal pose, as a real calibration does), its LiDAR packets are
+    not."""
+    res = simulate(tmp_path, SimConfig(seed=21, seconds=1.2, camera=False, imu=False,
+                                       gnss_mode="rtk-float", calibration_error=True))
+    nominal = lanes["a"]
+    assert res.rig_toml.read_text() == nominal.rig_toml.read_text()
+    assert _sha(res.truth_csv) == _sha(nominal.truth_csv)
+
+    def streams(recording):
+        nmea, lidar = [], []
+        for m in iter_raw(recording):
+            (nmea if isinstance(m, NmeaSentence) else lidar).append(
+                m.sentence if isinstance(m, NmeaSentence) else bytes(m.data))
+        return nmea, lidar
+
+    (nmea0, lidar0), (nmea1, lidar1) = streams(nominal.recording), streams(res.recording)
+    assert nmea0 == nmea1
+    assert len(lidar0) == len(lidar1) and lidar0 != lidar1
+
+
 def test_truth_csv_columns_and_geodesy(lanes):
     res = lanes["a"]
     with open(res.truth_csv, newline="") as fh:

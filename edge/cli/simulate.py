@@ -67,6 +67,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--heading-bias-deg", type=float, help="fixed HDT heading bias (default drawn)")
     p.add_argument("--max-lean-deg", type=float, default=5.0,
                    help="largest stem lean from the vertical (default 5; half-normal, sd max/2.5)")
+    p.add_argument("--calibration-error", action="store_true",
+                   help="mount the LiDAR off its rig.toml pose by an error drawn from the rig's "
+                        "sigma_xyz_m / sigma_rpy_deg (the written rig.toml stays nominal)")
     p.add_argument("--no-stops", action="store_true", help="drive without stopping")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -117,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         rig_source=str(args.rig) if args.rig is not None else "rig.toml",
         heading_bias_deg=args.heading_bias_deg,
         max_lean_deg=args.max_lean_deg,
+        calibration_error=args.calibration_error,
         stops=not args.no_stops,
         return_mode=args.return_mode,
         rpm=args.rpm,

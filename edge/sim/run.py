@@ -22,7 +22,7 @@ import numpy as np
 
 from drivers.messages import CameraFrame, LidarPacket, NmeaSentence, RawMessage, XbusMessage
 from edge.errors import ConfigError, InputError
-from edge.rig import Rig, parse_rig
+from edge.rig import LidarRig, Rig, parse_rig, rotation_rpy_deg
 from edge.sim.gnss import GNSS_MODES, GnssSimulator
 from edge.sim.imu import ImuSimulator
 from edge.sim.lidar import LidarParams, LidarSimulator
@@ -45,6 +45,10 @@ class SimConfig:
     ``lidar``/``gnss``/``imu``/``camera`` switch the sensors; ``labels`` writes DIR/labels/ (and
     ``save_images`` DIR/images/) when the camera is on; ``rig_toml`` replaces the default rig
     (its [lidar] must be a VLP-16); ``heading_bias_deg`` fixes the HDT bias (None: drawn).
+    ``calibration_error`` mounts the LiDAR off its rig.toml pose by an error drawn from the
+    rig's own ``sigma_xyz_m`` / ``sigma_rpy_deg`` (the recording's rig keeps the nominal pose,
+    as a real rig's calibration file does), so that the budget's extrinsic term has an error
+    to cover; off, the LiDAR sits exactly where the rig says.
     """
 
     seed: int = 0
@@ -76,6 +80,7 @@ class SimConfig:
     dbh_sd_cm: float = 12.0
     tall_undergrowth_fraction: float = 0.3
     max_lean_deg: float = 5.0
+    calibration_error: bool = False
     progress: bool = False
 
 
@@ -124,6 +129,14 @@ def _validate(cfg: SimConfig) -> None:
         raise InputError(f"--fps must be > 0, got {cfg.fps}")
 
 
+def _miscalibrated(lidar: LidarRig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(R_base_lidar, xyz m) of a LiDAR mounted off its stated pose by an error drawn from its
+    stated 1-sigmas (SimConfig.calibration_error)."""
+    rpy = np.asarray(lidar.rpy_deg, float) + rng.normal(0.0, lidar.sigma_rpy_deg)
+    xyz = np.asarray(lidar.xyz, float) + rng.normal(0.0, lidar.sigma_xyz_m)
+    return rotation_rpy_deg(tuple(rpy)), xyz
+
+
 def _kind(msg: RawMessage) -> str:
     if isinstance(msg, LidarPacket):
         return "lidar_data" if msg.port == 2368 else "lidar_position"
@@ -166,8 +179,11 @@ class _Sensors:
                 sigma = rig.lidar.effective_range_sigma_m
             params = LidarParams(rpm=cfg.rpm, range_sigma_m=sigma, dropout_prob=cfg.dropout_prob,
                                  mixed_pixels=cfg.mixed_pixels, return_mode=cfg.return_mode)
+            mount_R, mount_xyz = rig.lidar.rotation(), np.asarray(rig.lidar.xyz, float)
+            if cfg.calibration_error:
+                mount_R, mount_xyz = _miscalibrated(rig.lidar, generator(s, "calibration", lane))
             self.lidar = LidarSimulator(
-                scene, traj, rig.lidar.rotation(), np.asarray(rig.lidar.xyz), cfg.start_ns,
+                scene, traj, mount_R, mount_xyz, cfg.start_ns,
                 generator(s, "lidar", lane), params,
                 rmc_at=self.gnss.rmc_at if self.gnss else None,
             )
