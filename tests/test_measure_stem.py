@@ -22,6 +22,22 @@ from measure_synth import Defects, synth_stem
 CLEAN = Defects(clutter_prob=0.0, ground_known_prob=1.0)
 
 
+#: no pose or extrinsic error: what a stem's own geometry does to its reading
+EXACT = dataclasses.replace(CLEAN, pose_bias_sigma_m=0.0, pose_noise_sigma_m=0.0,
+                            heading_sigma_rad=0.0, extrinsic_xyz_m=(0.0, 0.0, 0.0),
+                            extrinsic_rpy_rad=(0.0, 0.0, 0.0))
+
+
+def _leaned(points, rng: np.random.Generator, tilt: float = 0.25):
+    """(points, lean (2,)): the synthetic vertical stem's points sheared along a lean of
+    ``tilt`` (dx/dz) in a random direction about breast height, the finder's lean set to it."""
+    a = rng.uniform(0, 2 * np.pi)
+    lean = tilt * np.array([np.cos(a), np.sin(a)])
+    xyz = points.xyz.copy()
+    xyz[:, :2] += (xyz[:, 2] - (points.ground_z + 1.3))[:, None] * lean
+    return dataclasses.replace(points, xyz=xyz, lean=(lean[0], lean[1])), lean
+
+
 def observe(seed: int, kind: str = "circle", defects: Defects = CLEAN, **kw):
     rng = np.random.default_rng(seed)
     for _ in range(50):
@@ -261,18 +277,11 @@ def test_a_leaning_stem_is_fitted_about_the_finders_lean():
     the vertical stem's (the median error 1.20x over these 150 stems: the lean's two parameters
     cost the centre some precision); with the vertical prior (sigma 0.1) the fitted lean stays
     near zero."""
-    exact = dataclasses.replace(CLEAN, pose_bias_sigma_m=0.0, pose_noise_sigma_m=0.0,
-                                heading_sigma_rad=0.0, extrinsic_xyz_m=(0.0, 0.0, 0.0),
-                                extrinsic_rpy_rad=(0.0, 0.0, 0.0))
     rng = np.random.default_rng(21)
     lean_err, pos_err = [], []
     for _ in range(150):
-        points, truth = synth_stem(rng, "circle", exact)
-        a = rng.uniform(0, 2 * np.pi)
-        lean = 0.25 * np.array([np.cos(a), np.sin(a)])
-        xyz = points.xyz.copy()
-        xyz[:, :2] += (xyz[:, 2] - (points.ground_z + 1.3))[:, None] * lean
-        leaning = dataclasses.replace(points, xyz=xyz, lean=(lean[0], lean[1]))
+        points, truth = synth_stem(rng, "circle", EXACT)
+        leaning, lean = _leaned(points, rng)
         obs = [measure_stem(p) for p in (points, leaning,
                                          dataclasses.replace(leaning, lean=(0.0, 0.0)))]
         if all(isinstance(o, StemObservation) for o in obs):
@@ -342,19 +351,12 @@ def test_the_ground_maps_error_moves_a_leaning_stems_centre_along_its_lean():
     ground). Measured again with that ground 0.3 m higher and lower, a stem leaning 0.25 (14
     deg) has its centre moved by 0.25 x 0.3 m along the lean; the budget books that lean times
     the sigma, systematic; a vertical stem books almost nothing of it in its position."""
-    exact = dataclasses.replace(CLEAN, pose_bias_sigma_m=0.0, pose_noise_sigma_m=0.0,
-                                heading_sigma_rad=0.0, extrinsic_xyz_m=(0.0, 0.0, 0.0),
-                                extrinsic_rpy_rad=(0.0, 0.0, 0.0))
     cfg = MeasureConfig()
     rng = np.random.default_rng(8)
     moved, booked, vertical = [], [], []
     for _ in range(40):
-        points, _ = synth_stem(rng, "circle", exact)
-        a = rng.uniform(0, 2 * np.pi)
-        lean = 0.25 * np.array([np.cos(a), np.sin(a)])
-        xyz = points.xyz.copy()
-        xyz[:, :2] += (xyz[:, 2] - (points.ground_z + 1.3))[:, None] * lean
-        leaning = dataclasses.replace(points, xyz=xyz, lean=(lean[0], lean[1]))
+        points, _ = synth_stem(rng, "circle", EXACT)
+        leaning, lean = _leaned(points, rng)
         obs = [measure_stem(dataclasses.replace(leaning, ground_z=points.ground_z + dz))
                for dz in (-0.3, 0.0, 0.3)]
         upright = measure_stem(points)

@@ -120,6 +120,8 @@ def test_a_1_hz_fit_takes_five_fixes_up_to_the_one_after_the_sweeps():
             assert fit_track(t, fixes, int(t[j]), span_s=2.0, min_fixes=5) is None
             fit = fit_track(t, fixes, int(t[j]), span_s=2.0, min_fixes=5, max_span_s=10.0)
             assert fit is not None and fit.t_ref_ns == t[j]
+            # five fixes span 4 s: not within a 3 s limit
+            assert fit_track(t, fixes, int(t[j]), span_s=2.0, min_fixes=5, max_span_s=3.0) is None
             for phase_ns in (200_000_000, 500_000_000, 800_000_000):  # the sweeps' end
                 end = int(t[j]) - phase_ns
                 mids = end - 50_000_000 - 100_000_000 * np.arange(5)[::-1]

@@ -34,10 +34,10 @@ Stages (the names of StemObservation.budget / position_budget):
   the fusion averages it over the directions a stem was seen from (edge.fusion.floor) instead of
   taking it as one error common to every reading.
   Added to it: the evidence of the data, a coherent outline deviation of rms e (the residual rms
-  beyond noise, significance-thresholded) moves a fitted circle's radius by about e, and the
-  taper times the ground-height sigma; and the shape share of the candidates' disagreement
-  beyond their sigmas (S^2 = chi2 / dof > 1 scales w^T (C_noise + C_shape) w: the excess is split
-  between fit and shape in the proportion of those two parts). These stay common to every reading.
+  beyond noise, significance-thresholded) moves a fitted circle's radius by about e; and the
+  shape share of the candidates' disagreement beyond their sigmas (S^2 = chi2 / dof > 1 scales
+  w^T (C_noise + C_shape) w: the excess is split between fit and shape in the proportion of
+  those two parts). These stay common to every reading.
 - ground: the ground height the breast height is measured from. From the ground map (the
   finder's ground_z) its 1-sigma is ground_sigma_m (0.15 m) out to ground_sigma_onset_m (10 m)
   of range, growing e-fold every ground_sigma_efold_m (8 m) beyond: a VLP-16 sees the ground
