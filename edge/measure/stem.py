@@ -88,7 +88,8 @@ def measure_stem(
 
     # --- local ground ------------------------------------------------------------------------
     if points.ground_z is not None:
-        ground_z, ground_sigma, ground_measured = float(points.ground_z), 0.0, False
+        # the map's ground: its sigma is a range prior, set with the budget below
+        ground_z, ground_sigma, ground_measured = float(points.ground_z), None, False
     else:
         centre0 = np.median(xy_all, axis=0)
         r0 = float(np.clip(np.median(np.linalg.norm(xy_all - centre0, axis=1)), 0.05, 0.5))
@@ -326,7 +327,7 @@ def measure_stem(
     pose_rand, pose_sys = unc.pose_terms(points.pose_cov_en, points.pose_bias_cov_en,
                                          points.heading_sigma_rad, view, range_m)
     cov["pose"] = pose_rand + pose_sys
-    if not ground_measured:
+    if ground_sigma is None:
         ground_sigma = unc.ground_map_sigma_m(range_m, cfg.ground_sigma_m,
                                               cfg.ground_sigma_onset_m, cfg.ground_sigma_efold_m)
     var["ground"], cov["ground"] = unc.ground_terms(ground_sigma, fit.params[3:5],
