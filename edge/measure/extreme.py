@@ -34,14 +34,18 @@ import numpy as np
 
 from edge.measure.arrays import group_medians, median
 from edge.measure.errors import MeasureError
+from edge.measure.types import Occluders
 
 __all__ = [
     "ExtremeEstimate",
+    "beam_elevation",
     "edge_geometry",
     "edge_offset_moments",
     "extreme_points_diameter",
     "footprint_half_width_m",
+    "occluder_rings",
     "ring_labels",
+    "ring_occluders",
 ]
 
 
@@ -53,8 +57,7 @@ def ring_labels(
     None: all one sweep) the beam elevations seen from each point's sensor position, sorted,
     split where consecutive ones differ by more than gap_rad. A window of merged sweeps sees the
     stem from several sensor positions; a ring across sweeps would mix their silhouettes."""
-    v = xyz - sensor_xyz
-    elev = np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1]))
+    elev = beam_elevation(xyz, sensor_xyz)
     sw = np.zeros(len(xyz), dtype=np.int64) if sweep is None else np.asarray(sweep, np.int64)
     order = np.lexsort((elev, sw))
     new_sweep = np.diff(sw[order]) != 0
@@ -62,6 +65,48 @@ def ring_labels(
     labels = np.empty(len(xyz), dtype=int)
     labels[order] = np.cumsum(breaks)
     return labels
+
+
+def beam_elevation(xyz: np.ndarray, sensor_xyz: np.ndarray) -> np.ndarray:
+    """(N,) the elevation (rad) of each point (N, 3) seen from its sensor position (N, 3)."""
+    v = xyz - sensor_xyz
+    return np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1]))
+
+
+def occluder_rings(rings: np.ndarray, elevation_rad: np.ndarray, sweep: np.ndarray,
+                   occ_elevation_rad: np.ndarray, occ_sweep: np.ndarray,
+                   gap_rad: float = 0.0044) -> np.ndarray:
+    """(M,) the ring (ring_labels of the stem's points: ``rings``, their ``elevation_rad`` and
+    ``sweep``, (N,)) each of M occluders was fired on: the same sweep and an elevation within
+    ``gap_rad`` of the ring's median; -1 where no ring of the stem is on its laser."""
+    out = np.full(len(occ_elevation_rad), -1, dtype=np.int64)
+    if not len(rings) or not len(out):
+        return out
+    ids, med = group_medians(rings, elevation_rad)
+    ring_sweep = np.zeros(int(rings.max()) + 1, dtype=np.int64)
+    ring_sweep[rings] = sweep
+    same = ((ring_sweep[ids][None, :] == np.asarray(occ_sweep)[:, None])
+            & (np.abs(med[None, :] - np.asarray(occ_elevation_rad)[:, None]) < gap_rad))
+    hit = same.any(axis=1)
+    out[hit] = ids[np.argmax(same[hit], axis=1)]
+    return out
+
+
+def ring_occluders(near_xy: np.ndarray, rings: np.ndarray, xyz: np.ndarray,
+                   sensor_xyz: np.ndarray, sweep: np.ndarray, window: Occluders | None,
+                   gap_rad: float = 0.0044) -> tuple[np.ndarray, np.ndarray]:
+    """The extreme points' occluders of a stem whose points (N, 3) fired from ``sensor_xyz``
+    (N, 3) in ``sweep`` (N,) carry ``rings`` (N,): (xy (M, 2), the ring each hides (M,)). The
+    candidate's own points that are not the stem's, ``near_xy``, hide any ring (-1); the
+    window's points in front of it, ``window``, each the ring of its own sweep and laser
+    (occluder_rings), and none where it is on none of the stem's rings."""
+    ring = np.full(len(near_xy), -1, dtype=np.int64)
+    if window is None or not len(window.xy):
+        return near_xy, ring
+    on = occluder_rings(rings, beam_elevation(xyz, sensor_xyz), sweep, window.elevation_rad,
+                        window.sweep, gap_rad)
+    return (np.concatenate([near_xy, np.asarray(window.xy, np.float64)[on >= 0]]),
+            np.concatenate([ring, on[on >= 0]]))
 
 
 def footprint_half_width_m(range_m, exit_width_m: float, divergence_rad: float):
@@ -196,13 +241,15 @@ def extreme_points_diameter(
     occluder_xy: np.ndarray | None = None,
     n_sweeps: int = 1,
     widening: float = 0.5,
+    occluder_ring: np.ndarray | None = None,
 ) -> ExtremeEstimate:
     """Silhouette-based radius and centre from the stem's inlier points, ring by ring.
 
     xy, sensor_xy: (N, 2) site EN m; rings: (N,) ring labels; centre_guess: (2,) EN m (e.g. the
     circle fit's centre, only used to orient angles); occluder_xy: (M, 2) other points of the
     candidate (not the stem's): a ring whose silhouette edge has one of them in front of the stem
-    within three azimuth steps is occluded there and left out; n_sweeps: how many sweeps the
+    within three azimuth steps is occluded there and left out (occluder_ring (M,): the ring label
+    each one hides, -1 for any ring; None: all -1); n_sweeps: how many sweeps the
     rings come from (their azimuth quantisation phases are independent). Raises MeasureError
     without a usable ring.
     """
@@ -210,7 +257,8 @@ def extreme_points_diameter(
         np.asarray(xy, float), np.asarray(sensor_xy, float), np.asarray(rings),
         np.asarray(centre_guess, float), range_sigma_m, beam_divergence_rad, beam_exit_width_m,
         min_ring_points,
-        np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float), widening)
+        np.zeros((0, 2)) if occluder_xy is None else np.asarray(occluder_xy, float), widening,
+        occluder_ring)
     if not len(radii):
         raise MeasureError("no ring with enough points for the extreme-points diameter")
     # a ring cut by an occluder or by the end of the stem sees a narrower silhouette, never a
@@ -269,13 +317,14 @@ def _ring_runs(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_divergence_rad,
-                      beam_exit_width_m, min_ring_points, occ, widening=0.5):
+                      beam_exit_width_m, min_ring_points, occ, widening=0.5, occ_ring=None):
     """Each usable ring's silhouette estimate (see extreme_points_diameter), all rings at once:
     (radius, centre (2,), azimuth step, half-width, front range, centre distance, central
     points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
     min_ring_points points, a half-width outside (0, 1.2) rad, fewer than two central points,
-    or an occluder in front of its silhouette edge (within three azimuth steps)."""
-    order, _, counts = _ring_runs(rings)
+    or an occluder in front of its silhouette edge (within three azimuth steps; occ_ring: the
+    ring each occluder hides, -1 any)."""
+    order, starts, counts = _ring_runs(rings)
     big = counts >= min_ring_points
     if not big.any():
         return tuple(np.zeros((0, 2)) if k == 1 else np.zeros(0) for k in range(8))
@@ -342,6 +391,9 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
         lo, hi, st = az_lo[used, None], az_hi[used, None], step[used, None]
         near_edge = ((az_o > lo - 3 * st) & (az_o < lo + st)) | ((az_o > hi - st)
                                                                   & (az_o < hi + 3 * st))
+        if occ_ring is not None:  # an occluder hides its own ring (or, at -1, any)
+            label = rings[order[starts[big]]][used, None]
+            near_edge &= (occ_ring[None, :] < 0) | (occ_ring[None, :] == label)
         ok[used[(front & near_edge).any(axis=1)]] = False
     ca, sa = np.cos(bis), np.sin(bis)
     u = np.stack([c_dir[:, 0] * ca - c_dir[:, 1] * sa, c_dir[:, 0] * sa + c_dir[:, 1] * ca],

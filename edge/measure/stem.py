@@ -27,7 +27,7 @@ from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
 from edge.measure.correction import Corrector, corrector_for
 from edge.measure.errors import MeasureError
-from edge.measure.extreme import edge_samples, extreme_points_diameter, ring_labels
+from edge.measure.extreme import edge_samples, extreme_points_diameter, ring_labels, ring_occluders
 from edge.measure.gates import (
     arc_coverage,
     arc_degrees,
@@ -212,13 +212,15 @@ def measure_stem(
     ok_ring = np.zeros(int(rings.max()) + 1, dtype=bool)  # rings are labelled 0..K-1
     ok_ring[ok_ids] = True
     ring_pts &= ok_ring[rings]
+    occ_xy, occ_ring = ring_occluders(xy_all[in_range & ~own], rings, xyz, sensor, sweep,
+                                      points.occluders, cfg.ring_gap_rad)
     try:
         ext = extreme_points_diameter(
             xy_all[ring_pts], sxy_all[ring_pts], rings[ring_pts], fit.centre,
             range_sigma_m=points.range_sigma_m, angle_sigma_rad=points.angle_sigma_rad,
             beam_divergence_rad=cfg.beam_divergence_rad,
             beam_exit_width_m=cfg.beam_exit_width_m,
-            occluder_xy=xy_all[in_range & ~own],
+            occluder_xy=occ_xy, occluder_ring=occ_ring,
             n_sweeps=len(set(sweep[ring_pts].tolist())),
             widening=cfg.footprint_widening,
         )

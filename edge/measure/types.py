@@ -17,6 +17,18 @@ __all__ = ["Rejection", "StemObservation", "StemPoints"]
 
 
 @dataclass(frozen=True)
+class Occluders:
+    """Points in front of a stem that are not its candidate's (edge.perception.occluders): site
+    EN ``xy`` (M, 2) m, the beam ``elevation_rad`` (M,) each was fired at (seen from its firing
+    position) and its ``sweep`` (M,) int within the window. Each hides the ring of its own sweep
+    and laser only."""
+
+    xy: np.ndarray
+    elevation_rad: np.ndarray
+    sweep: np.ndarray
+
+
+@dataclass(frozen=True)
 class StemPoints:
     """One stem candidate seen in one scan: its LiDAR points near breast height and context.
 
@@ -45,6 +57,8 @@ class StemPoints:
     #   lean prior is centred there
     cluttered: bool = False  # the finder split the stem out of foliage touching it (budget
     #   stage "clutter")
+    occluders: Occluders | None = None  # the window's other points in front of the stem: the
+    #   extreme points' occluders beyond the candidate's own
 
     def finite_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(xyz, sensor_xyz, sweep) as float64 / int64 arrays, the rows with a non-finite

@@ -21,12 +21,13 @@ import numpy as np
 
 from edge.measure.config import MeasureConfig
 from edge.measure.stem import measure_stem
-from edge.measure.types import Rejection, StemObservation, StemPoints
+from edge.measure.types import Occluders, Rejection, StemObservation, StemPoints
 from edge.measure.uncertainty import psd
 from edge.perception.association import AssociationConfig, CameraCandidate, associate
 from edge.perception.camera_merge import lidar_outside_camera
 from edge.perception.detection import Detection
 from edge.perception.lidar_stems import LidarStemConfig, find_stems
+from edge.perception.occluders import FrontPoints
 from edge.perception.projection import CameraView
 
 if TYPE_CHECKING:
@@ -99,8 +100,8 @@ class WindowResult:
     association's, then the measurement's), the measurement results in candidate order, the
     GNSS bias covariance its observations share (None: the window had no candidates), the
     seconds of each part (``camera_decode``, ``camera_detect``, ``stems``, ``association``,
-    ``measure``) and the camera detection's counts (the camera intake's: ``frames_detected``,
-    ``detections``, ``frames_undecodable``)."""
+    ``occluders``, ``measure``) and the camera detection's counts (the camera intake's:
+    ``frames_detected``, ``detections``, ``frames_undecodable``)."""
 
     counters: Counter[str]
     rejections: Counter[str]
@@ -222,8 +223,15 @@ def stem_points(
     bias_cov = psd(job.pose_cov_en * settings.gnss_bias_fraction
                    - job.pose_jitter_m**2 * np.eye(2))
     range_sigma_m = settings.range_sigma_m if job.range_sigma_m is None else job.range_sigma_m
+    every = [*candidates, *image]
+    start = time.perf_counter()
+    m = settings.measure  # the measurement's slice range, its rings taken whole
+    front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.sweep, job.ground_z,
+                                  m.slice_low_m - m.ring_margin_m, m.slice_high_m + m.ring_margin_m)
+    occluders = [Occluders(*front.in_front_of((c.east_m, c.north_m), c.radius_m)) for c in every]
+    seconds["occluders"] += time.perf_counter() - start
     points = []
-    for cand in [*candidates, *image]:
+    for cand, occ in zip(every, occluders, strict=True):
         from_camera = isinstance(cand, CameraCandidate)
         points.append(StemPoints(
             t_ns=job.t_mid_ns,
@@ -244,5 +252,6 @@ def stem_points(
             sweep=job.sweep[cand.index],
             lean=cand.lean,
             cluttered=not from_camera and cand.cluttered,
+            occluders=occ,
         ))
     return points
