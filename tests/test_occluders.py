@@ -20,7 +20,7 @@ from measure_synth import Defects, synth_stem
 
 
 def test_the_points_in_front_of_a_stem_are_those_inside_its_cone_from_their_own_firing() -> None:
-    # a stem of 0.2 m radius at (10, 0); the sensor at the origin, then 1 m north
+    # a stem of 0.2 m radius at (10, 0); the sensor at the origin, for the last point 1 m north
     xy = np.array([
         [5.0, 0.0],    # in front, on the bearing
         [5.0, 0.12],   # in front, inside the cone (half-angle 0.02 rad + margin)
@@ -31,15 +31,12 @@ def test_the_points_in_front_of_a_stem_are_those_inside_its_cone_from_their_own_
     ])
     sensor = np.zeros((6, 2))
     sensor[5] = (0.0, 1.0)
-    front = FrontPoints(xy, sensor, np.zeros(6), np.zeros(6, np.int64))
-    got, _, _ = front.in_front_of((10.0, 0.0), 0.2)
-    assert got.tolist() == [[5.0, 0.0], [5.0, 0.12], [5.0, 0.5]]
-    assert np.allclose(front.in_front_of((10.0, 0.0), 0.2)[0][2], xy[5])  # the last one
+    front = FrontPoints(np.arange(6) + 100, xy, sensor)
+    assert front.in_front_of((10.0, 0.0), 0.2).tolist() == [100, 101, 105]
     # heights: only the slice range above each point's ground, NaN ground left out
-    xyz = np.column_stack([xy[:3], [0.5, 1.3, np.nan]])
-    ground = np.array([0.0, 0.0, 0.0])
-    kept = FrontPoints.of_window(xyz, np.zeros((3, 3)), np.zeros(3, np.int64), ground, 0.7, 1.9)
-    assert kept.xy.tolist() == [[5.0, 0.12]]
+    xyz = np.column_stack([xy[:3], [0.5, 1.3, 1.3]])
+    kept = FrontPoints.of_window(xyz, np.zeros((3, 3)), np.array([0.0, 0.0, np.nan]), 0.7, 1.9)
+    assert kept.index.tolist() == [1] and kept.xy.tolist() == [[5.0, 0.12]]
 
 
 def _sapling_stems(n: int) -> list:

@@ -13,7 +13,7 @@ import numpy as np
 
 from edge.measure.errors import MeasureError
 
-__all__ = ["Rejection", "StemObservation", "StemPoints"]
+__all__ = ["Occluders", "Rejection", "StemObservation", "StemPoints"]
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ A stem candidate carries only its column's points (within 15 cm of its surface),
 a metre in front of it, which hides one side of its silhouette from some rings, is not among
 them. The extreme-points diameter leaves out a ring whose silhouette edge has something in front
 of it on the same laser (edge.measure.extreme); these are the points it checks. Frame: site ENU
-m; elevations rad.
+m.
 """
 
 from __future__ import annotations
@@ -23,32 +23,28 @@ MARGIN_RAD = 0.03
 
 @dataclass(frozen=True)
 class FrontPoints:
-    """A window's points at the measurement's heights: ``xy`` (M, 2) site EN m, ``sensor_xy``
-    (M, 2) the LiDAR's horizontal position at each one's firing, ``elevation_rad`` (M,) the beam
-    elevation it was fired at (seen from there) and ``sweep`` (M,) int its sweep in the window."""
+    """A window's points at the measurement's heights: ``index`` (M,) their indices in the
+    window, ``xy`` (M, 2) site EN m and ``sensor_xy`` (M, 2) the LiDAR's horizontal position at
+    each one's firing."""
 
+    index: np.ndarray
     xy: np.ndarray
     sensor_xy: np.ndarray
-    elevation_rad: np.ndarray
-    sweep: np.ndarray
 
     @classmethod
-    def of_window(cls, xyz: np.ndarray, sensor_xyz: np.ndarray, sweep: np.ndarray,
-                  ground_z: np.ndarray, low_m: float, high_m: float) -> FrontPoints:
-        """The points (N, 3) whose height above their ground (N,) m lies in [low_m, high_m]
-        (NaN ground: left out)."""
+    def of_window(cls, xyz: np.ndarray, sensor_xyz: np.ndarray, ground_z: np.ndarray,
+                  low_m: float, high_m: float) -> FrontPoints:
+        """The window's points (N, 3) whose height above their ground (N,) m lies in
+        [low_m, high_m] (NaN ground: left out)."""
         h = xyz[:, 2] - ground_z
-        keep = (h >= low_m) & (h <= high_m)
-        v = xyz[keep] - sensor_xyz[keep]
-        return cls(xyz[keep, :2], sensor_xyz[keep, :2],
-                   np.arctan2(v[:, 2], np.hypot(v[:, 0], v[:, 1])), sweep[keep])
+        index = np.flatnonzero((h >= low_m) & (h <= high_m))
+        return cls(index, xyz[index, :2], sensor_xyz[index, :2])
 
     def in_front_of(self, centre_en: tuple[float, float], radius_m: float,
-                    margin_rad: float = MARGIN_RAD) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(xy (K, 2), elevation_rad (K,), sweep (K,)) of the points nearer their sensor than a
-        stem of ``radius_m`` centred at ``centre_en`` by more than its radius, within its
-        silhouette's half-angle plus ``margin_rad`` of its centre's bearing (both seen from each
-        point's own firing)."""
+                    margin_rad: float = MARGIN_RAD) -> np.ndarray:
+        """The window indices of the points nearer their sensor than a stem of ``radius_m``
+        centred at ``centre_en`` by more than its radius, within its silhouette's half-angle
+        plus ``margin_rad`` of its centre's bearing (both seen from each point's own firing)."""
         to_stem = np.asarray(centre_en, dtype=np.float64) - self.sensor_xy
         to_point = self.xy - self.sensor_xy
         d_stem = np.hypot(to_stem[:, 0], to_stem[:, 1])
@@ -57,4 +53,4 @@ class FrontPoints:
         dot = (to_stem * to_point).sum(axis=1)
         half = np.arcsin(np.clip(radius_m / np.maximum(d_stem, 1e-9), 0.0, 1.0))
         front = (d_point < d_stem - radius_m) & (np.abs(np.arctan2(cross, dot)) < half + margin_rad)
-        return self.xy[front], self.elevation_rad[front], self.sweep[front]
+        return self.index[front]

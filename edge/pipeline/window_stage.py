@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edge.measure.config import MeasureConfig
+from edge.measure.extreme import beam_elevation
 from edge.measure.stem import measure_stem
 from edge.measure.types import Occluders, Rejection, StemObservation, StemPoints
 from edge.measure.uncertainty import psd
@@ -226,9 +227,14 @@ def stem_points(
     every = [*candidates, *image]
     start = time.perf_counter()
     m = settings.measure  # the measurement's slice range, its rings taken whole
-    front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.sweep, job.ground_z,
+    front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.ground_z,
                                   m.slice_low_m - m.ring_margin_m, m.slice_high_m + m.ring_margin_m)
-    occluders = [Occluders(*front.in_front_of((c.east_m, c.north_m), c.radius_m)) for c in every]
+    occluders = []
+    for c in every:
+        idx = front.in_front_of((c.east_m, c.north_m), c.radius_m)
+        occluders.append(Occluders(job.xyz[idx, :2],
+                                   beam_elevation(job.xyz[idx], job.sensor_xyz[idx]),
+                                   job.sweep[idx]))
     seconds["occluders"] += time.perf_counter() - start
     points = []
     for cand, occ in zip(every, occluders, strict=True):
