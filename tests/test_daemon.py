@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import socket
 import sys
 import threading
@@ -474,6 +475,23 @@ def _pose_messages(seconds: float) -> list:
                     "180.0,M,18.0,M,1.0,0000")
             out.append(nmea(format_sentence(body)[:-2], t + 30_000_000))
     return out
+
+
+def test_the_signal_handler_takes_no_lock_the_interrupted_main_thread_may_hold(tmp_path):
+    """A signal handler runs in the main thread between two of its bytecodes, possibly inside
+    the main loop's own stop_event.wait() while that thread holds the Event's lock (a plain
+    Lock): a handler that took it blocked forever (the daemon logged the signal and ran on, a
+    restart under test_daemon_live.py never shut down). It records the signal, and the loop
+    stops on it."""
+    daemon, thread, rc, _ = _start_in_thread(tmp_path, "measure_workers = 0\n")
+    handler = threading.Thread(target=daemon.request_stop, args=(signal.SIGTERM, None),
+                               daemon=True)
+    with daemon.stop_event._cond:  # what Event.wait holds before it waits
+        handler.start()
+        handler.join(2.0)
+        assert not handler.is_alive()
+    thread.join(30.0)
+    assert not thread.is_alive() and rc == [0]
 
 
 def test_live_pose_history_is_trimmed_so_memory_stays_flat(tmp_path):

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import sys
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -13,7 +14,10 @@ from edge.measure.config import MeasureConfig
 from edge.measure.extreme import beam_elevation
 from edge.measure.stem import measure_stem
 from edge.measure.types import Occluders, StemObservation
+from edge.perception.association import AssociationConfig
+from edge.perception.lidar_stems import LidarStemConfig
 from edge.perception.occluders import FrontPoints
+from edge.pipeline.window_stage import WindowJob, WindowSettings, stem_points
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from measure_synth import Defects, synth_stem
@@ -87,3 +91,48 @@ def test_a_sapling_beyond_the_candidate_hides_the_rings_it_stands_in_front_of() 
     assert same_off_laser == n_both
     # and those rings read the silhouette narrow (seeds 2024, 7, 99: -5.3, -3.0, -4.1 cm)
     assert np.mean(hidden) < np.nanmean(seen) - 1.5
+
+
+def test_the_window_stage_hands_each_candidate_the_points_in_front_of_it() -> None:
+    """A window of one stem with a sapling 0.3-1.5 m in front (measure_synth): the finder's
+    candidate holds the stem's column, and the window stage gives it the sapling's points."""
+    settings = WindowSettings(LidarStemConfig(), AssociationConfig(), True, MeasureConfig(), 0.03,
+                              0.0015, (0.01, 0.01, 0.01), (0.002, 0.002, 0.003), 1.0)
+    rng = np.random.default_rng(11)
+    checked = 0
+    for _ in range(200):
+        p, truth = synth_stem(rng, "circle", Defects(clutter_prob=1.0, ground_known_prob=1.0),
+                              range_m=float(rng.uniform(4, 8)))
+        n = len(p.xyz)
+        job = WindowJob(p.t_ns, p.xyz, p.sensor_xyz, np.zeros(n, np.int64),
+                        np.full(n, p.ground_z), p.pose_cov_en, p.heading_sigma_rad)
+        found = stem_points(job, settings, Counter(), Counter(), Counter())
+        stems = [s for s in found
+                 if np.linalg.norm(np.median(s.xyz[:, :2], axis=0) - truth.centre_en) < 0.1]
+        if len(stems) != 1:
+            continue
+        occ = stems[0].occluders
+        # the window's points nearer the sensor than the stem's front by 0.3 m, on its bearing
+        # within its half-angle, at the measurement's heights: the sapling where it is in the way
+        v = p.xyz[:, :2] - p.sensor_xyz[:, :2]
+        to_stem = truth.centre_en - p.sensor_xyz[0, :2]
+        d = np.linalg.norm(to_stem)
+        off = np.abs(np.arctan2(to_stem[0] * v[:, 1] - to_stem[1] * v[:, 0], v @ to_stem))
+        h = p.xyz[:, 2] - p.ground_z
+        blocking = ((np.linalg.norm(v, axis=1) < d - truth.dbh_cm / 200 - 0.3)
+                    & (off < np.arcsin(truth.dbh_cm / 200 / d)) & (h > 0.7) & (h < 1.9))
+        if not blocking.any():
+            continue
+        got = {tuple(q) for q in np.round(occ.xy, 9)}
+        assert {tuple(q) for q in np.round(p.xyz[blocking, :2], 9)} <= got
+        # none of the candidate's own points (they are its occluders already); each fired on a
+        # VLP-16 laser (2 deg apart, the pose and extrinsic errors tilt them a little) in sweep 0
+        assert not got & {tuple(q) for q in np.round(stems[0].xyz[:, :2], 9)}
+        to_laser = np.degrees(occ.elevation_rad) + 15
+        assert np.abs(to_laser - 2 * np.round(to_laser / 2)).max() < 0.5
+        assert (occ.sweep == 0).all()
+        checked += 1
+        if checked == 5:
+            break
+    assert checked == 5
+

@@ -87,6 +87,7 @@ class Daemon:
         except OSError as exc:
             raise DaemonError(f"{source}: daemon.output_dir {self.out_dir}: {exc}") from exc
         self.stop_event = threading.Event()
+        self._signal: int | None = None  # the SIGTERM / SIGINT received (request_stop)
         self.notifier = Notifier()
         self.cpu = CpuMeter()
         self.peak_pss_kib = 0  # the largest pss_kib of the status samples so far
@@ -131,9 +132,22 @@ class Daemon:
 
     # --------------------------------------------------------------------------------- run
     def request_stop(self, signum: int | None = None, _frame: Any = None) -> None:
+        """Stop the daemon. As the SIGTERM / SIGINT handler (``signum``) it only records the
+        signal, which the main loop reads within a second: the handler runs in the main thread
+        between two of its bytecodes, and an Event.set() or a log line there deadlocks where
+        that thread was interrupted holding the same lock (inside the loop's own Event.wait: a
+        daemon that logged the signal and then ran on, its shutdown never starting)."""
         if signum is not None:
-            log.info("signal %s: shutting down", signal.Signals(signum).name)
+            self._signal = signum
+            return
         self.stop_event.set()
+
+    def _stopping(self) -> bool:
+        """Whether to leave the main loop: request_stop was called, or a signal came."""
+        if self._signal is not None and not self.stop_event.is_set():
+            log.info("signal %s: shutting down", signal.Signals(self._signal).name)
+            self.stop_event.set()
+        return self.stop_event.is_set()
 
     def run(self, *, install_signals: bool = True) -> int:
         if install_signals:
@@ -213,9 +227,9 @@ class Daemon:
         now = time.monotonic()
         next_status = now + dc.status.period_s
         next_wd = now if wd else float("inf")
-        while not self.stop_event.is_set():
+        while not self._stopping():
             timeout = max(0.0, min(next_status, next_wd) - time.monotonic())
-            if self.stop_event.wait(min(timeout, 1.0)):
+            if self.stop_event.wait(min(timeout, 1.0)) or self._stopping():
                 break
             now = time.monotonic()
             if not self.worker.alive:

@@ -230,8 +230,8 @@ def stem_points(
     front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.ground_z,
                                   m.slice_low_m - m.ring_margin_m, m.slice_high_m + m.ring_margin_m)
     occluders = []
-    for c in every:
-        idx = front.in_front_of((c.east_m, c.north_m), c.radius_m)
+    for c in every:  # the candidate's own points are its own occluders already
+        idx = np.setdiff1d(front.in_front_of((c.east_m, c.north_m), c.radius_m), c.index)
         occluders.append(Occluders(job.xyz[idx, :2],
                                    beam_elevation(job.xyz[idx], job.sensor_xyz[idx]),
                                    job.sweep[idx]))
