@@ -134,9 +134,10 @@ class Daemon:
     def request_stop(self, signum: int | None = None, _frame: Any = None) -> None:
         """Stop the daemon. As the SIGTERM / SIGINT handler (``signum``) it only records the
         signal, which the main loop reads within a second: the handler runs in the main thread
-        between two of its bytecodes, and an Event.set() or a log line there deadlocks where
-        that thread was interrupted holding the same lock (inside the loop's own Event.wait: a
-        daemon that logged the signal and then ran on, its shutdown never starting)."""
+        between two of its bytecodes, so an Event.set() there deadlocks where that thread was
+        interrupted inside the loop's own Event.wait holding the Event's lock (a daemon that
+        logged the signal and then ran on, its shutdown never starting), and a log line can
+        fail as a re-entrant write to the stream the thread was writing."""
         if signum is not None:
             self._signal = signum
             return
