@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from edge.measure.config import MeasureConfig
-from edge.measure.extreme import beam_elevation
+from edge.measure.occlusion import beam_elevation
 from edge.measure.stem import measure_stem
 from edge.measure.types import Occluders, StemObservation
 from edge.perception.association import AssociationConfig

@@ -1,5 +1,5 @@
 """The DBH candidates that measure_stem reconciles (circle fit, slices, extreme points), each
-with its per-stage variance parts, and a small vectorised helper.
+with its per-stage variance parts, and their joint covariance for the reconciliation.
 
 Units: DBH in cm (variances cm^2), centres in site EN metres (covariances m^2).
 """
@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from edge.measure import uncertainty as unc
+from edge.measure.arrays import median
 from edge.measure.circle import CircleFit
 from edge.measure.extreme import ExtremeEstimate
 
@@ -85,3 +86,54 @@ def extreme_candidate(ext: ExtremeEstimate) -> Candidate:
         ext.cov_centre,
         np.zeros((2, 2)),
     )
+
+
+@dataclass(frozen=True)
+class CandidateCovariance:
+    """The joint errors of C candidates (cm^2): ``outline`` (K, C, C) each outline harmonic's
+    covariance of their shape errors, ``shape`` (C, C) the outline's plus each one's own excess,
+    ``noise`` (C, C) the LiDAR, fit and edge parts with their correlations, ``extreme`` (C,) bool
+    which are extreme-points candidates, and ``weight_var`` (C,) each one's variance as the
+    tree's fused DBH weighs it."""
+
+    outline: np.ndarray
+    shape: np.ndarray
+    noise: np.ndarray
+    extreme: np.ndarray
+    weight_var: np.ndarray
+
+
+def candidate_covariance(candidates: list[Candidate], arc_deg: float,
+                         harmonic_rms: tuple[float, ...], reconcile_scans: float
+                         ) -> CandidateCovariance:
+    """The candidates' CandidateCovariance for the reconciliation, the outline's harmonics of
+    rms ``harmonic_rms`` (MeasureConfig.shape_harmonic_rms) seen over an arc of ``arc_deg``."""
+    ref = median(np.array([c.dbh_cm for c in candidates]))  # shape sigmas scale with the stem,
+    #   not with a wild candidate
+    rel: dict[tuple[str, str], np.ndarray] = {}  # (4,) per outline harmonic
+    kinds = {c.kind for c in candidates}
+    for ka in kinds:
+        for kb in kinds:  # shape_rel_terms is symmetric in the kinds: each pair once
+            if (kb, ka) not in rel:
+                rel[ka, kb] = rel[kb, ka] = unc.shape_rel_terms(ka, kb, arc_deg, harmonic_rms)
+    c_outline = ref**2 * np.moveaxis(
+        np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates]), -1, 0)
+    c_shape = c_outline.sum(axis=0) + ref**2 * np.diag([c.excess_rel**2 for c in candidates])
+    # noise: circle and slices use disjoint points; the extreme points share theirs and the
+    # azimuth sampling with both, counted as fully correlated (conservative)
+    s_noise = np.sqrt([c.var_lidar + c.var_fit + c.var_edge for c in candidates])
+    extreme = np.array([c.kind == "extreme" for c in candidates])
+    c_noise = np.where(extreme[:, None] != extreme[None, :], np.outer(s_noise, s_noise), 0.0)
+    c_noise += np.diag(s_noise**2)
+    # the circles' common edge parts come from the same silhouette edges: fully correlated
+    s_edge = np.sqrt([c.var_edge for c in candidates])
+    same_circ = ~extreme[:, None] & ~extreme[None, :] & ~np.eye(len(candidates), dtype=bool)
+    c_noise += np.where(same_circ, np.outer(s_edge, s_edge), 0.0)
+    # weights for the tree's fused DBH: a candidate's random variance (LiDAR, fit) counts over
+    # reconcile_scans, its systematic one (shape, footprint, a short arc's radius bias) whole;
+    # measure_stem's sigma is this combination's, under the full covariance
+    var_sys = np.diag(c_shape) + unc.FOOTPRINT_COMMON * np.array([c.var_edge for c in candidates])
+    var_random = np.diag(c_noise + c_shape) - var_sys
+    short_arc = np.minimum([c.var_bias for c in candidates], var_random)
+    weight_var = var_sys + short_arc + (var_random - short_arc) / max(1.0, reconcile_scans)
+    return CandidateCovariance(c_outline, c_shape, c_noise, extreme, weight_var)

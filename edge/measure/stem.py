@@ -14,8 +14,8 @@ from dataclasses import replace
 import numpy as np
 
 from edge.measure import uncertainty as unc
-from edge.measure.arrays import group_medians, median
-from edge.measure.candidates import circle_candidate, extreme_candidate
+from edge.measure.arrays import group_medians
+from edge.measure.candidates import candidate_covariance, circle_candidate, extreme_candidate
 from edge.measure.circle import (
     CircleFit,
     behind_circle,
@@ -27,7 +27,7 @@ from edge.measure.cluster import main_cluster
 from edge.measure.config import MeasureConfig
 from edge.measure.correction import Corrector, corrector_for
 from edge.measure.errors import MeasureError
-from edge.measure.extreme import edge_samples, extreme_points_diameter, ring_labels, ring_occluders
+from edge.measure.extreme import edge_samples, extreme_points_diameter, ring_labels
 from edge.measure.gates import (
     arc_coverage,
     arc_degrees,
@@ -38,6 +38,7 @@ from edge.measure.gates import (
     too_few_points,
 )
 from edge.measure.ground import local_ground
+from edge.measure.occlusion import ring_occluders
 from edge.measure.reconcile import reconcile
 from edge.measure.slices import Band, breast_height_band, neighbour_slices
 from edge.measure.types import Rejection, StemObservation, StemPoints
@@ -231,37 +232,10 @@ def measure_stem(
     # --- reconciliation ----------------------------------------------------------------------
     names = [c.name for c in candidates]
     dbh = np.array([c.dbh_cm for c in candidates])
-    ref = median(dbh)  # shape sigmas scale with the stem, not with a wild candidate
-    rel: dict[tuple[str, str], np.ndarray] = {}  # (4,) per outline harmonic
-    kinds = {c.kind for c in candidates}
-    for ka in kinds:
-        for kb in kinds:  # shape_rel_terms is symmetric in the kinds: each pair once
-            if (kb, ka) not in rel:
-                rel[ka, kb] = rel[kb, ka] = unc.shape_rel_terms(ka, kb, arc,
-                                                                cfg.shape_harmonic_rms)
-    # (K, C, C): each outline harmonic's covariance of the candidates' shape errors, cm^2
-    c_outline = ref**2 * np.moveaxis(
-        np.array([[rel[a.kind, b.kind] for b in candidates] for a in candidates]), -1, 0)
-    c_shape = c_outline.sum(axis=0) + ref**2 * np.diag([c.excess_rel**2 for c in candidates])
-    # noise: circle and slices use disjoint points; the extreme points share theirs and the
-    # azimuth sampling with both, counted as fully correlated (conservative)
-    s_noise = np.sqrt([c.var_lidar + c.var_fit + c.var_edge for c in candidates])
-    kinds = np.array([c.kind == "extreme" for c in candidates])
-    c_noise = np.where(kinds[:, None] != kinds[None, :], np.outer(s_noise, s_noise), 0.0)
-    c_noise += np.diag(s_noise**2)
-    # the circles' common edge parts come from the same silhouette edges: fully correlated
-    s_edge = np.sqrt([c.var_edge for c in candidates])
-    same_circ = ~kinds[:, None] & ~kinds[None, :] & ~np.eye(len(candidates), dtype=bool)
-    c_noise += np.where(same_circ, np.outer(s_edge, s_edge), 0.0)
-    # weights for the tree's fused DBH: a candidate's random variance (LiDAR, fit) counts over
-    # reconcile_scans, its systematic one (shape, footprint, a short arc's radius bias) whole;
-    # the sigma below is this combination's, under the full covariance
-    var_sys = np.diag(c_shape) + unc.FOOTPRINT_COMMON * np.array([c.var_edge for c in candidates])
-    var_random = np.diag(c_noise + c_shape) - var_sys
-    short_arc = np.minimum([c.var_bias for c in candidates], var_random)
-    weight_var = var_sys + short_arc + (var_random - short_arc) / max(1.0, cfg.reconcile_scans)
+    joint = candidate_covariance(candidates, arc, cfg.shape_harmonic_rms, cfg.reconcile_scans)
+    c_outline, c_shape, c_noise, kinds = joint.outline, joint.shape, joint.noise, joint.extreme
     rec = reconcile(names, dbh, c_noise + c_shape, rule=cfg.reconcile_rule,
-                    alpha=cfg.reconcile_alpha, weight_var=weight_var)
+                    alpha=cfg.reconcile_alpha, weight_var=joint.weight_var)
     idx = [names.index(n) for n in rec.used]
     w = np.array([rec.weights[n] for n in rec.used])
     used = [candidates[i] for i in idx]

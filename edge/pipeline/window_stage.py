@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from edge.measure.config import MeasureConfig
-from edge.measure.extreme import beam_elevation
+from edge.measure.occlusion import beam_elevation
 from edge.measure.stem import measure_stem
 from edge.measure.types import Occluders, Rejection, StemObservation, StemPoints
 from edge.measure.uncertainty import psd
@@ -123,13 +123,18 @@ def run_window(job: WindowJob, settings: WindowSettings) -> WindowResult:
     points = stem_points(job, settings, counters, rejections, seconds)
     if not points:
         return WindowResult(counters, rejections, [], None, seconds, camera)
-    k, n = job.part
     start = time.perf_counter()
-    results = [measure_stem(p, settings.measure)
-               for p in points[len(points) * k // n:len(points) * (k + 1) // n]]
+    results = [measure_stem(p, settings.measure) for p in points[part_of(len(points), job.part)]]
     seconds["measure"] += time.perf_counter() - start
     return WindowResult(counters, rejections, results, points[0].pose_bias_cov_en, seconds,
                         camera)
+
+
+def part_of(n: int, part: tuple[int, int]) -> slice:
+    """The candidates (of ``n``) that the k-th of ``part`` = (k, parts) measures
+    (WindowJob.part): consecutive, every candidate in one part."""
+    k, parts = part
+    return slice(n * k // parts, n * (k + 1) // parts)
 
 
 def with_detections(job: WindowJob, settings: WindowSettings, camera: Counter[str],
@@ -183,11 +188,12 @@ def merge_parts(parts: list[WindowResult]) -> WindowResult:
     """The whole window's result from those of its parts 0..n-1 (``WindowJob.part``), in order:
     the counts, rejections and stem-finding seconds of the first (every part finds the same
     candidates, from the same detections: the parts' jobs carry no frame), every part's
-    measurements and measurement seconds."""
+    measurements and its occluders' and measurement seconds."""
     first = parts[0]
     seconds = Counter(first.seconds)
     for part in parts[1:]:
-        seconds["measure"] += part.seconds["measure"]
+        for key in ("occluders", "measure"):
+            seconds[key] += part.seconds[key]
     return WindowResult(first.counters, first.rejections,
                         [r for part in parts for r in part.results], first.bias_cov, seconds,
                         first.camera)
@@ -199,7 +205,9 @@ def stem_points(
 ) -> list[StemPoints]:
     """The measurement's inputs: the LiDAR-only finder's stems and, with a camera view, the
     stems its detections select plus the finder's that no detection covers (see
-    edge.perception.camera_merge). Counts go into ``counters`` and ``rejections``."""
+    edge.perception.camera_merge), those that ``job.part`` measures with the window's points
+    in front of them (edge.perception.occluders; the others' None). Counts go into
+    ``counters`` and ``rejections``."""
     start = time.perf_counter()
     candidates = find_stems(job.xyz, job.sensor_xyz, job.ground_z, settings.stems, rejections)
     seconds["stems"] += time.perf_counter() - start
@@ -226,15 +234,19 @@ def stem_points(
     range_sigma_m = settings.range_sigma_m if job.range_sigma_m is None else job.range_sigma_m
     every = [*candidates, *image]
     start = time.perf_counter()
-    m = settings.measure  # the measurement's slice range, its rings taken whole
-    front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.ground_z,
-                                  m.slice_low_m - m.ring_margin_m, m.slice_high_m + m.ring_margin_m)
-    occluders = []
-    for c in every:  # the candidate's own points are its own occluders already
+    occluders: list[Occluders | None] = [None] * len(every)
+    mine = range(len(every))[part_of(len(every), job.part)]  # those this part measures
+    if mine:
+        m = settings.measure  # the measurement's slice range, its rings taken whole
+        front = FrontPoints.of_window(job.xyz, job.sensor_xyz, job.ground_z,
+                                      m.slice_low_m - m.ring_margin_m,
+                                      m.slice_high_m + m.ring_margin_m)
+    for i in mine:  # the candidate's own points are its own occluders already
+        c = every[i]
         idx = np.setdiff1d(front.in_front_of((c.east_m, c.north_m), c.radius_m), c.index)
-        occluders.append(Occluders(job.xyz[idx, :2],
-                                   beam_elevation(job.xyz[idx], job.sensor_xyz[idx]),
-                                   job.sweep[idx]))
+        occluders[i] = Occluders(job.xyz[idx, :2],
+                                 beam_elevation(job.xyz[idx], job.sensor_xyz[idx]),
+                                 job.sweep[idx])
     seconds["occluders"] += time.perf_counter() - start
     points = []
     for cand, occ in zip(every, occluders, strict=True):
