@@ -150,7 +150,9 @@ def _rings_one_by_one(xy, sensor_xy, rings, centre, range_sigma, div, exit_w, mi
         bis = 0.5 * (az.max() + az.min())
         a = az - bis
         central = np.abs(a) < 0.7 * half
-        if not 0 < half < 1.2 or central.sum() < 2:
+        if central.sum() < 2:  # a ring of two or three samples: its range from all of them
+            central[:] = True
+        if not 0 < half < 1.2:
             continue
         s = np.sin(half)
         d = np.median(rng[central] / (np.cos(a[central])
@@ -175,7 +177,8 @@ def _rings_one_by_one(xy, sensor_xy, rings, centre, range_sigma, div, exit_w, mi
 def test_all_rings_at_once_are_the_rings_one_by_one() -> None:
     """The extreme-points rings (edge.measure.extreme._ring_silhouettes, vectorised over the
     rings) against a ring-by-ring computation: the same rings kept, the same estimates up to
-    rounding; rings too short, with too few central points and occluded at an edge left out."""
+    rounding; rings too short and occluded at an edge left out, a ring of three samples (one
+    central) kept."""
     from edge.measure.extreme import _ring_silhouettes
 
     centre, radius = np.array([4.0, 1.0]), 0.17
@@ -184,8 +187,11 @@ def test_all_rings_at_once_are_the_rings_one_by_one() -> None:
         s_k = np.array([0.1 * ring - 0.5, -0.2])  # a sensor moving between sweeps
         to_c = centre - s_k
         half = np.arcsin(radius / np.linalg.norm(to_c))
-        n = 2 if ring == 3 else int(RNG.integers(8, 30))  # ring 3: too short
-        ang = np.arctan2(to_c[1], to_c[0]) + np.linspace(-half, half, n) * 0.98
+        n = {3: 2, 7: 3}.get(ring, int(RNG.integers(8, 30)))  # ring 3: too short
+        # ring 7: three samples whose outer two lie outside the central 70 % (the footprint's
+        # widening taken off the silhouette is large against their spacing)
+        ang = np.arctan2(to_c[1], to_c[0]) + np.linspace(-half, half, n) * (
+            0.3 if ring == 7 else 0.98)
         rho = np.linalg.norm(to_c) - radius + RNG.normal(0, 0.003, n) + 0.01 * np.abs(
             np.linspace(-1, 1, n))
         xy.append(s_k + rho[:, None] * np.c_[np.cos(ang), np.sin(ang)])

@@ -192,7 +192,7 @@ def extreme_points_diameter(
     angle_sigma_rad: float,
     beam_divergence_rad: float = 0.003,
     beam_exit_width_m: float = 0.0127,
-    min_ring_points: int = 3,
+    min_ring_points: int = 2,
     occluder_xy: np.ndarray | None = None,
     n_sweeps: int = 1,
     widening: float = 0.5,
@@ -276,9 +276,9 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     """Each usable ring's silhouette estimate (see extreme_points_diameter), all rings at once:
     (radius, centre (2,), azimuth step, half-width, front range, centre distance, central
     points, footprint half-angle) per ring, in ring order. A ring is left out with fewer than
-    min_ring_points points, a half-width outside (0, 1.2) rad, fewer than two central points,
-    or an occluder in front of its silhouette edge (within three azimuth steps; occ_ring: the
-    ring each occluder hides, -1 any)."""
+    min_ring_points points, a half-width outside (0, 1.2) rad, or an occluder in front of its
+    silhouette edge (within three azimuth steps; occ_ring: the ring each occluder hides, -1
+    any)."""
     order, starts, counts = _ring_runs(rings)
     big = counts >= min_ring_points
     if not big.any():
@@ -322,8 +322,14 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     # silhouette is unbiased by range noise (a minimum range is not)
     a = az - bis[seg]
     central = np.abs(a) < 0.7 * half[seg]
+    # a small or far stem's ring holds two or three samples, widened outward by the footprint, so
+    # its central 70 % may hold none or one: such a ring takes d from all its samples (an error
+    # delta in d moves r by delta sin(theta) only). Dropping it instead keeps only the rings whose
+    # quantisation phase gave an extra sample, the wider ones (a +2 to +3 cm DBH bias on stems
+    # under 15 cm at 10-20 m)
+    central |= (np.bincount(seg[central], minlength=n_ring) < 2)[seg]
     n_c = np.bincount(seg[central], minlength=n_ring)
-    ok = (half > 0) & (half < 1.2) & (n_c >= 2)
+    ok = (half > 0) & (half < 1.2)
     central &= ok[seg]
     ac = a[central]
     d_i = rng_all[central] / (np.cos(ac) - np.sqrt(np.maximum(s[seg[central]] ** 2
@@ -333,7 +339,7 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     used = np.flatnonzero(ok)
     if len(used):
         compact = np.cumsum(ok) - 1  # ring -> index among the used rings
-        d_k[used] = group_medians(compact[ring_c], d_i)[1]  # each used ring: >= 2 points
+        d_k[used] = group_medians(compact[ring_c], d_i)[1]  # every used ring has points
     rho_f = d_k * (1 - s)
     r = rho_f * s / (1 - s)
     if len(occ) and len(used):
