@@ -14,8 +14,8 @@ def test_a_small_far_stems_rings_of_three_samples_give_an_unbiased_diameter() ->
     """A 10-14 cm stem at 14 m spans 2.5-3.5 azimuth steps: its rings hold two to four samples,
     and with the footprint's widening taken off, the outer two of three lie outside the central
     70 % of the silhouette. Every draw gives an estimate, unbiased over the quantisation phase
-    (mean within 0.3 cm of the tape over 300 draws; keeping only the rings whose phase gave a
-    fourth sample read them 2-3 cm wide, or none at all)."""
+    (mean within 0.3 cm of the tape over 300 draws). Keeping only the rings whose phase gave a
+    fourth sample read the 12 and 14 cm stems 4.8 and 2.8 cm wide, and gave the 10 cm one none."""
     for dbh in (10.0, 12.0, 14.0):
         est = extreme_dbh_cm(dbh, 14.0, 300)
         assert len(est) >= 295, dbh
