@@ -12,6 +12,7 @@ Not a test (pytest collects ``test_*.py`` only).
 from __future__ import annotations
 
 import numpy as np
+from measure_synth import ray_circle
 
 from edge.measure.errors import MeasureError
 from edge.measure.extreme import extreme_points_diameter, footprint_half_width_m
@@ -35,12 +36,10 @@ def silhouette_rings(rng: np.random.Generator, dbh_cm: float, range_m: float, n_
     xy, rings = [], []
     for k in range(n_rings):
         az = np.arange(-edge + rng.uniform(0, AZ_STEP_RAD), edge, AZ_STEP_RAD)
-        b = range_m * np.cos(az)
-        rho = np.where(np.abs(az) < theta,
-                       b - np.sqrt(np.maximum(r**2 - (range_m * np.sin(az)) ** 2, 0.0)),
-                       np.sqrt(range_m**2 - r**2))
-        rho = rho + rng.normal(0, 0.005, az.size)
-        xy.append(rho[:, None] * np.c_[np.cos(az), np.sin(az)])
+        dirs = np.c_[np.cos(az), np.sin(az)]
+        rho = ray_circle(np.zeros(2), dirs, centre, r)
+        rho = np.where(np.isfinite(rho), rho, np.sqrt(range_m**2 - r**2))  # the widened margin
+        xy.append((rho + rng.normal(0, 0.005, az.size))[:, None] * dirs)
         rings.append(np.full(az.size, k))
     return np.concatenate(xy), np.concatenate(rings), centre
 

@@ -327,8 +327,10 @@ def _ring_silhouettes(xy, sensor_xy, rings, centre_guess, range_sigma_m, beam_di
     # delta in d moves r by delta sin(theta) only). Dropping it instead keeps only the rings whose
     # quantisation phase gave an extra sample, the wider ones (a +2 to +3 cm DBH bias on stems
     # under 15 cm at 10-20 m)
-    central |= (np.bincount(seg[central], minlength=n_ring) < 2)[seg]
     n_c = np.bincount(seg[central], minlength=n_ring)
+    few = n_c < 2
+    central |= few[seg]
+    n_c = np.where(few, counts, n_c)
     ok = (half > 0) & (half < 1.2)
     central &= ok[seg]
     ac = a[central]
